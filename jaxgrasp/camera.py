@@ -10,6 +10,7 @@ millimetres (``factor_depth`` 1000), 0 = no measurement.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 import pathlib
 import tempfile
@@ -133,6 +134,7 @@ def intrinsics_preset(camera: str, width: int = 1280, height: int = 720) -> Intr
 # --------------------------------------------------------------------------
 
 
+@functools.partial(jax.jit, static_argnames=("depth_scale", "min_depth", "max_depth"))
 def depth_to_points(
     depth: jax.typing.ArrayLike,
     intrinsics: Intrinsics,
@@ -141,7 +143,7 @@ def depth_to_points(
     min_depth: float = 0.0,
     max_depth: float = float("inf"),
 ) -> tuple[jax.Array, jax.Array]:
-    """Back-project a depth image to an organised point cloud. Jittable.
+    """Back-project a depth image to an organised point cloud (jitted).
 
     Args:
       depth: (..., H, W) depth along the optical axis, in units of
@@ -183,8 +185,9 @@ def depth_to_points(
     return jnp.stack([x, y, z], axis=-1), valid
 
 
+@jax.jit
 def project_points(points: jax.typing.ArrayLike, intrinsics: Intrinsics) -> tuple[jax.Array, jax.Array]:
-    """Project camera-frame points to pixel coordinates. Jittable.
+    """Project camera-frame points to pixel coordinates (jitted).
 
     Args:
       points: (..., 3) camera frame, metres.
