@@ -1,0 +1,89 @@
+"""Shared benchmark harness: compile timed apart, warm-up, median, items/s, ratio.
+
+Every benchmark in bench/ builds a list of `Case`s (one per implementation, the
+first of a group being the named baseline) and calls `run_cases`, which prints
+
+    | case | impl | compile s | median ms | items/s | ratio vs baseline |
+
+`ratio` is baseline median / this median (so > 1 means faster than the baseline).
+JAX callables are timed after `block_until_ready`; their first call (trace +
+compile + run) is reported separately as `compile s`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import platform
+import statistics
+import time
+from typing import Any, Callable, Sequence
+
+import jax
+import numpy as np
+
+
+@dataclasses.dataclass
+class Case:
+    group: str  # what is computed, e.g. "depth_to_points 1280x720"
+    impl: str  # who computes it, e.g. "jax jit", "numpy", "open3d"
+    fn: Callable[[], Any]  # zero-argument callable doing one full computation
+    items: int  # items processed per call (points, matrices, ...)
+
+
+@dataclasses.dataclass
+class Result:
+    group: str
+    impl: str
+    compile_s: float
+    median_s: float
+    items_per_s: float
+    ratio: float
+
+
+def _block(x: Any) -> Any:
+    return jax.tree_util.tree_map(lambda a: a.block_until_ready() if hasattr(a, "block_until_ready") else a, x)
+
+
+def time_case(case: Case, repeats: int = 20, min_time_s: float = 0.5) -> tuple[float, float]:
+    """Returns (first-call seconds, median seconds of the following calls)."""
+    t0 = time.perf_counter()
+    _block(case.fn())
+    first = time.perf_counter() - t0
+    _block(case.fn())  # warm-up
+    times = []
+    start = time.perf_counter()
+    while len(times) < repeats or (time.perf_counter() - start < min_time_s and len(times) < 10 * repeats):
+        t0 = time.perf_counter()
+        _block(case.fn())
+        times.append(time.perf_counter() - t0)
+    return first, statistics.median(times)
+
+
+def device_description() -> str:
+    d = jax.devices()[0]
+    kind = getattr(d, "device_kind", d.platform)
+    return f"{d.platform}:{kind} x{jax.device_count()} (jax {jax.__version__}, {platform.machine()}, {platform.python_version()})"
+
+
+def run_cases(cases: Sequence[Case], repeats: int = 20, title: str = "") -> list[Result]:
+    results: list[Result] = []
+    baseline: dict[str, float] = {}
+    for case in cases:
+        first, med = time_case(case, repeats=repeats)
+        baseline.setdefault(case.group, med)
+        results.append(Result(case.group, case.impl, first, med, case.items / med, baseline[case.group] / med))
+    print_table(results, title=title)
+    return results
+
+
+def print_table(results: Sequence[Result], title: str = "") -> None:
+    print(f"# {title}  {datetime.date.today().isoformat()}  {device_description()}")
+    print("| case | impl | first call s | median ms | items/s | ratio vs baseline |")
+    print("|---|---|---:|---:|---:|---:|")
+    for r in results:
+        print(f"| {r.group} | {r.impl} | {r.compile_s:.3f} | {r.median_s * 1e3:.3f} | {r.items_per_s:.3g} | {r.ratio:.2f} |")
+
+
+def max_abs_diff(a: Any, b: Any) -> float:
+    return float(np.max(np.abs(np.asarray(a, np.float64) - np.asarray(b, np.float64))))
