@@ -3,11 +3,13 @@
 Every benchmark in bench/ builds a list of `Case`s (one per implementation, the
 first of a group being the named baseline) and calls `run_cases`, which prints
 
-    | case | impl | compile s | median ms | items/s | ratio vs baseline |
+    | case | impl | first timed call s | median ms | items/s | ratio vs baseline |
 
 `ratio` is baseline median / this median (so > 1 means faster than the baseline).
-JAX callables are timed after `block_until_ready`; their first call (trace +
-compile + run) is reported separately as `compile s`.
+JAX callables are timed after `block_until_ready`; the first timed call is
+reported apart from the median. It includes trace + compile only when the
+case's function was not already called: most `_kernels_*.py` modules run
+their correctness checks first, so there it is a warm call.
 """
 
 from __future__ import annotations
@@ -79,7 +81,7 @@ def run_cases(cases: Sequence[Case], repeats: int = 20, title: str = "") -> list
 
 def print_table(results: Sequence[Result], title: str = "") -> None:
     print(f"# {title}  {datetime.date.today().isoformat()}  {device_description()}")
-    print("| case | impl | first call s | median ms | items/s | ratio vs baseline |")
+    print("| case | impl | first timed call s | median ms | items/s | ratio vs baseline |")
     print("|---|---|---:|---:|---:|---:|")
     for r in results:
         print(f"| {r.group} | {r.impl} | {r.compile_s:.3f} | {r.median_s * 1e3:.3f} | {r.items_per_s:.3g} | {r.ratio:.2f} |")
