@@ -69,3 +69,21 @@ def check_finite(name: str, x: Any, where: str = "") -> None:
             f"{name}{loc}: expected finite values, got {n} non-finite "
             f"entr{'y' if n == 1 else 'ies'} (first at index {i}: {a[i]})"
         )
+
+
+def as_array(x: Any) -> Any:
+    """``x`` itself if it is an array (numpy, jax, tracer), else ``np.asarray(x)``
+    (so shape/dtype checks need no device op)."""
+    return x if isinstance(x, (jax.Array, np.ndarray)) else np.asarray(x)
+
+
+def check_mask(mask: Any, n: int, name: str, where: str) -> Any:
+    """``None`` (all valid) or ``mask`` after checking it is an (n,) bool array."""
+    if mask is None:
+        return None
+    mask = as_array(mask)
+    if tuple(np.shape(mask)) != (n,):
+        raise ValueError(f"{name} in {where}: expected shape ({n},), got {shape_str(np.shape(mask))}")
+    if mask.dtype != np.bool_:
+        raise TypeError(f"{name} in {where}: expected a bool array, got dtype {mask.dtype}")
+    return mask

@@ -13,7 +13,6 @@ import dataclasses
 import functools
 import os
 import pathlib
-import tempfile
 from typing import Any
 
 import cv2
@@ -21,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxgrasp import _checks
+from jaxgrasp import _checks, _io
 
 DEPTH_FACTOR = 1000.0
 """Depth PNG units per metre (GraspNet ``factor_depth``)."""
@@ -269,17 +268,9 @@ def write_depth_png(path: str | os.PathLike, depth_mm: Any) -> pathlib.Path:
         raise ValueError(f"write_depth_png({path}): expected a non-empty (H, W) image, got shape {d.shape}")
     if path.suffix.lower() != ".png":
         raise ValueError(f"write_depth_png: expected a .png path, got {path}")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem + ".", suffix=".png")
-    os.close(fd)
-    try:
+    with _io.atomic_path(path, suffix=".png") as tmp:
         if not cv2.imwrite(tmp, np.ascontiguousarray(d)):
             raise OSError(f"write_depth_png: OpenCV could not write {path}")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
     return path
 
 

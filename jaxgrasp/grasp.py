@@ -22,14 +22,13 @@ from __future__ import annotations
 import dataclasses
 import os
 import pathlib
-import tempfile
 from typing import Any, Union
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxgrasp import _checks
+from jaxgrasp import _checks, _io
 
 GRASP_ARRAY_LEN = 17
 """Number of floats in one GraspNet grasp record."""
@@ -431,16 +430,9 @@ def save_dump(
     path = dump_path(dump_root, scene_id, camera, frame_id)
     arr = grasps.to_numpy() if isinstance(grasps, Grasps) else np.asarray(grasps)
     _check_records(arr, f"save_dump({path})")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
+    with _io.atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
             np.save(f, np.ascontiguousarray(arr), allow_pickle=False)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
     return path
 
 

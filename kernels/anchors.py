@@ -224,8 +224,8 @@ def shift_anchors(
     _scalar_arg("momentum", momentum, lambda v: 0.0 <= v < 1.0, "a float in [0, 1)")
     if period is not None and not (isinstance(period, (int, float)) and not isinstance(period, bool) and period > 0):
         raise ValueError(f"period in {_WHERE}: expected None or a Python float > 0, got {period!r}")
-    anchors, angles = _arr(anchors), _arr(angles)
-    mask = _mask_arg(mask, np.shape(angles)[0], "mask", _WHERE)
+    anchors, angles = _checks.as_array(anchors), _checks.as_array(angles)
+    mask = _checks.check_mask(mask, np.shape(angles)[0], "mask", _WHERE)
     return _shift_impl(anchors, angles, mask, iterations, tol, None if period is None else float(period), momentum)
 
 
@@ -240,18 +240,5 @@ def _scalar_arg(name, x, ok, what, integer=False):
         raise ValueError(f"{name} in {_WHERE}: expected {what}, got {x!r}")
 
 
-def _arr(x):
-    """x itself if it is an array (numpy, jax, tracer), else np.asarray(x)."""
-    return x if isinstance(x, (jax.Array, np.ndarray)) else np.asarray(x)
 
 
-def _mask_arg(mask, n: int, name: str, where: str):
-    """None or the (n,) bool mask, with shape and dtype checks (no device op)."""
-    if mask is None:
-        return None
-    mask = _arr(mask)
-    if tuple(np.shape(mask)) != (n,):
-        raise ValueError(f"{name} in {where}: expected shape ({n},), got {_checks.shape_str(np.shape(mask))}")
-    if mask.dtype != np.bool_:
-        raise TypeError(f"{name} in {where}: expected a bool array, got dtype {mask.dtype}")
-    return mask

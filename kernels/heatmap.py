@@ -99,13 +99,10 @@ def _check_image_shape(shape, where: str) -> tuple[int, int]:
 # implementations, so a call costs one dispatch.
 
 
-def _arr(x):
-    """x itself if it is an array (numpy, jax, tracer), else np.asarray(x)."""
-    return x if isinstance(x, (jax.Array, np.ndarray)) else np.asarray(x)
 
 
 def _centers_arg(centers_uv, where: str):
-    centers_uv = _arr(centers_uv)
+    centers_uv = _checks.as_array(centers_uv)
     _checks.check_float("centers_uv", centers_uv, where)
     s = tuple(np.shape(centers_uv))
     if len(s) != 2 or s[1] != 2:
@@ -114,23 +111,13 @@ def _centers_arg(centers_uv, where: str):
 
 
 def _vector_arg(x, n: int, name: str, where: str):
-    x = _arr(x)
+    x = _checks.as_array(x)
     _checks.check_float(name, x, where)
     if tuple(np.shape(x)) != (n,):
         raise ValueError(f"{name} in {where}: expected shape ({n},), got {_checks.shape_str(np.shape(x))}")
     return x
 
 
-def _mask_arg(mask, n: int, name: str, where: str):
-    """None (all valid) or the (n,) bool mask."""
-    if mask is None:
-        return None
-    mask = _arr(mask)
-    if tuple(np.shape(mask)) != (n,):
-        raise ValueError(f"{name} in {where}: expected shape ({n},), got {_checks.shape_str(np.shape(mask))}")
-    if mask.dtype != np.bool_:
-        raise TypeError(f"{name} in {where}: expected a bool array, got dtype {mask.dtype}")
-    return mask
 
 
 def _mask_in(mask, n: int) -> jax.Array:
@@ -151,7 +138,7 @@ def _anchors_arg(anchors, num_anchors, where: str):
     if anchors is None:
         k = HGGD_NUM_ANCHORS if num_anchors is None else _check_int("num_anchors", num_anchors, where, 1)
         return None, k
-    anchors = _arr(anchors)
+    anchors = _checks.as_array(anchors)
     _checks.check_float("anchors", anchors, where)
     _checks.check_ndim("anchors", anchors, 1, "shape (k_a,)", where)
     k = np.shape(anchors)[0]
@@ -261,7 +248,7 @@ def gaussian_heatmap(
         if widths is not None:
             _vector_arg(widths, g, "widths", where)
         w = None
-    valid = _mask_arg(mask, g, "mask", where)
+    valid = _checks.check_mask(mask, g, "mask", where)
     return _heatmap_impl(c, w, valid, hw, float(sigma_scale), float(min_sigma), radius, bool(round_centers))
 
 
@@ -339,7 +326,7 @@ def greedy_center_nms(
     """
     where = "greedy_center_nms"
     c = _centers_arg(centers_uv, where)
-    valid = _mask_arg(mask, c.shape[0], "mask", where)
+    valid = _checks.check_mask(mask, c.shape[0], "mask", where)
     if np.ndim(min_distance) != 0:
         raise ValueError(f"min_distance in {where}: expected a scalar, got shape {np.shape(min_distance)}")
     return _nms_impl(c, valid, min_distance, bool(round_centers))
@@ -449,7 +436,7 @@ def decode_heatmap(
         raise ValueError(f"k in {where}: expected 1 <= k <= {n_cand} candidates, got {k}")
     if np.ndim(threshold) != 0:
         raise ValueError(f"threshold in {where}: expected a scalar, got shape {np.shape(threshold)}")
-    return _decode_heatmap_impl(_arr(heatmap), threshold, k, window, cell, bool(refine))
+    return _decode_heatmap_impl(_checks.as_array(heatmap), threshold, k, window, cell, bool(refine))
 
 
 @functools.partial(jax.jit, static_argnames=("k", "window", "cell", "refine"))
@@ -618,8 +605,8 @@ def grid_attributes(
     wd = _vector_arg(widths, g, "widths", where)
     dp = _vector_arg(depths, g, "depths", where)
     anc, k = _anchors_arg(anchors, num_anchors, where)
-    valid = _mask_arg(mask, g, "mask", where)
-    dvalid = _mask_arg(depth_mask, g, "depth_mask", where)
+    valid = _checks.check_mask(mask, g, "mask", where)
+    dvalid = _checks.check_mask(depth_mask, g, "depth_mask", where)
     wn = _scalar_arg("width_norm", width_norm, where, positive=True)
     dn = _scalar_arg("depth_norm", depth_norm, where, positive=True)
     return _grid_impl(c, a, wd, dp, valid, dvalid, anc, wn, dn, (h, w), cell, k)
@@ -763,7 +750,7 @@ def decode_grid(
     if ka != k:
         raise ValueError(f"anchors in {where}: expected {k} anchors (attrs has k_a = {k}), got {ka}")
     c = _centers_arg(centers_uv, where)
-    v = _mask_arg(valid, c.shape[0], "valid", where)
+    v = _checks.check_mask(valid, c.shape[0], "valid", where)
     cell = _check_int("cell", cell, where, 1)
     num_rotations = _check_int("num_rotations", num_rotations, where, 1)
     if num_rotations > k:
@@ -771,7 +758,7 @@ def decode_grid(
     wn = _scalar_arg("width_norm", width_norm, where, positive=True)
     dn = _scalar_arg("depth_norm", depth_norm, where, positive=True)
     ms = _scalar_arg("min_score", min_score, where)
-    maps = [_arr(x) for x in maps]
+    maps = [_checks.as_array(x) for x in maps]
     return _decode_grid_impl(*maps, c, v, anc, wn, dn, ms, cell, num_rotations)
 
 
