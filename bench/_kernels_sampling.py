@@ -5,14 +5,27 @@ Group (paper size B=4 clouds, N=20,000 points, M=1,024 samples):
                     PointCloud.farthest_point_down_sample (one cloud at a
                     time) | jaxgrasp farthest_point_sample (jit)
 
+Group (GPU only, skipped elsewhere), same sizes:
+  FPS Pallas        jaxgrasp farthest_point_sample (jnp, jit) | the Pallas
+                    Triton kernel (sampling_pallas) with its default
+                    parameters | with square="asm". With JAXGRASP_FPS_SWEEP=1
+                    also a sweep of kernel parameters (num_warps, block,
+                    reg_chunks, coord_chunks); a sweep point that fails to
+                    compile is reported and skipped.
+
 Checks: jaxgrasp indices equal the numpy loop's exactly (same float32
-arithmetic and tie rule). open3d starts elsewhere and returns points, not
+arithmetic and tie rule); every Pallas variant equals the jnp op and the
+numpy loop exactly (indices and counts). open3d starts elsewhere and returns points, not
 indices, so for it the check is the coverage radius (largest distance from a
 cloud point to its nearest sample): the two greedy samplings must agree
 within 10 %.
 """
 
 from __future__ import annotations
+
+import functools
+import inspect
+import os
 
 import jax
 import numpy as np
@@ -101,4 +114,62 @@ def cases(small: bool = False) -> list[Case]:
     print(f"check FPS vs numpy loop: identical index rows {same}/{b}")
     assert same == b, "jaxgrasp FPS differs from the numpy reference"
     out.append(Case(group, "jaxgrasp farthest_point_sample (jit)", lambda: fps(pj), b * m))
+    return out + _pallas_cases(pts, ref, m)
+
+
+# (name, kernel keyword arguments); the first is the default configuration.
+_PALLAS_CONFIGS = [("default", {}), ("square=asm", {"square": "asm"})]
+_PALLAS_SWEEP = [
+    ("num_warps=16", {"num_warps": 16}),
+    ("num_warps=32", {"num_warps": 32}),
+    ("num_warps=4", {"num_warps": 4}),
+    ("block=4096", {"block": 4096}),
+    ("block=1024", {"block": 1024}),
+    ("coord_chunks=0", {"coord_chunks": 0}),
+    ("coord_chunks=2", {"coord_chunks": 2}),
+    ("coord_chunks=5", {"coord_chunks": 5}),
+    ("reg_chunks=5", {"reg_chunks": 5}),
+    ("reg_chunks=0 (all in memory)", {"reg_chunks": 0}),
+    ("num_warps=16 square=asm", {"num_warps": 16, "square": "asm"}),
+    ("coord_chunks=2 square=asm", {"coord_chunks": 2, "square": "asm"}),
+]
+
+
+def _pallas_cases(pts: np.ndarray, ref: np.ndarray, m: int) -> list[Case]:
+    """GPU only: the Pallas kernel beside the jnp op, each variant checked
+    exactly against the jnp op's indices and counts and the numpy loop's."""
+    if jax.default_backend() != "gpu":
+        print("skip FPS Pallas cases: default backend is not gpu")
+        return []
+    from jaxgrasp.kernels import sampling_pallas
+
+    b, n, _ = pts.shape
+    group = f"FPS Pallas B={b} N={n} M={m}"
+    pj = jax.device_put(pts)
+    jfps = jax.jit(lambda p: farthest_point_sample(p, m))
+    j_idx, j_count = (np.asarray(a) for a in jfps(pj))
+    out = [Case(group, "jaxgrasp farthest_point_sample jnp (jit)", lambda: jfps(pj), b * m)]
+    configs = _PALLAS_CONFIGS + (_PALLAS_SWEEP if os.environ.get("JAXGRASP_FPS_SWEEP") else [])
+    params = inspect.signature(sampling_pallas.farthest_point_sample_pallas).parameters
+    defaults = {k: v.default for k, v in params.items() if v.kind is inspect.Parameter.KEYWORD_ONLY}
+    for name, kw in configs:
+        fn = jax.jit(functools.partial(sampling_pallas.farthest_point_sample_pallas, num_samples=m, **kw))
+        p = {**defaults, **kw}
+        lay = sampling_pallas._layout(n, p["block"], p["num_warps"], p["reg_chunks"], p["coord_chunks"],
+                                      p["num_stages"], p["square"], False)
+        try:
+            idx, count = (np.asarray(a) for a in fn(pj))
+        except Exception as e:  # a sweep point Triton cannot compile: report, go on
+            print(f"check FPS Pallas {name}: FAILED to compile or run ({type(e).__name__}: {str(e)[:400]})")
+            if name == "default":
+                raise
+            continue
+        same_j = int((idx == j_idx).all(1).sum())
+        same_r = int((idx == ref).all(1).sum())
+        ok = same_j == b and same_r == b and (count == j_count).all()
+        print(f"check FPS Pallas {name} [C={lay.c} chunks={lay.n_chunks} reg={lay.n_reg} coord={lay.n_coord} "
+              f"warps={lay.num_warps}]: identical index rows vs jnp {same_j}/{b}, vs numpy {same_r}/{b}, "
+              f"counts {'equal' if (count == j_count).all() else 'DIFFER'} ({'OK' if ok else 'MISMATCH'})")
+        assert ok, f"Pallas FPS ({name}) differs from the jnp op"
+        out.append(Case(group, f"jaxgrasp FPS Pallas {name} (jit)", lambda fn=fn: fn(pj), b * m))
     return out

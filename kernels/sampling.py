@@ -11,8 +11,8 @@ function bit for bit:
   reduction carries the winner's coordinates. About two kernels per pick
   (XLA splits a long row reduction in two): B=4, N=20,000, M=1,024 takes
   4.7 ms on an H100 (jax 0.11.2), about 4.5 us a pick whatever B is. Going
-  under ~2.5 ms needs one kernel for the whole loop (a Pallas kernel with
-  the cloud resident on chip), not attempted here.
+  under ~2.5 ms needs one kernel for the whole loop: ``backend="pallas"``
+  (``sampling_pallas``, a Pallas/Triton kernel with the cloud on chip).
 * CPU: ``lax.fori_loop`` over an (N/128, 128) layout with the argmax split
   into vectorisable max / min reductions (XLA:CPU runs a (value, index)
   reduction element by element, 7x slower).
@@ -40,6 +40,8 @@ def farthest_point_sample(
     points: jax.typing.ArrayLike,
     num_samples: int,
     mask: jax.typing.ArrayLike | None = None,
+    *,
+    backend: str = "jnp",
 ) -> tuple[jax.Array, jax.Array]:
     """Farthest point sampling of ``num_samples`` indices.
 
@@ -66,6 +68,13 @@ def farthest_point_sample(
       mask: (N,) or (..., N) bool, or None for all valid. Points with mask
         False or with a non-finite coordinate are never picked (non-finite
         points are masked, never raise, also under jit).
+      backend: "jnp" (default: the XLA lowerings above, on every platform)
+        or "pallas": ``sampling_pallas.farthest_point_sample_pallas``, the
+        whole pick loop in one Pallas/Triton kernel, same results bit for
+        bit. On a GPU backend it runs the Triton kernel; on any other
+        backend it runs the same kernel through the Pallas interpreter
+        (slow: for tests only). "jnp" stays the default, also on GPU, until
+        the Pallas kernel has been measured there.
 
     Returns:
       indices: (M,) / (..., M) int32 indices into ``points``. Entries
@@ -75,9 +84,11 @@ def farthest_point_sample(
 
     Raises:
       ValueError: points not (..., N, 3), mask shape not points.shape[:-1],
-        num_samples not an int >= 1.
+        num_samples not an int >= 1, backend not "jnp" / "pallas".
       TypeError: points not floating point, mask not bool.
     """
+    if backend not in ("jnp", "pallas"):
+        raise ValueError(f"backend in {_WHERE}: expected 'jnp' or 'pallas', got {backend!r}")
     if not isinstance(num_samples, (int, np.integer)) or isinstance(num_samples, bool) or num_samples < 1:
         raise ValueError(f"num_samples in {_WHERE}: expected a static Python int >= 1, got {num_samples!r}")
     num_samples = int(num_samples)
@@ -98,6 +109,12 @@ def farthest_point_sample(
         if mdt != np.bool_:
             raise TypeError(f"mask in {_WHERE}: expected a bool array, got dtype {mdt}")
         mask = jnp.asarray(mask)
+    if backend == "pallas":
+        from . import sampling_pallas  # imported on use: keeps jax.experimental.pallas out of plain imports
+
+        return sampling_pallas.farthest_point_sample_pallas(
+            points, num_samples, mask, interpret=jax.default_backend() != "gpu"
+        )
     return _fps_batched(points, mask, num_samples)
 
 
