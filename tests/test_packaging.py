@@ -63,6 +63,10 @@ def test_wheel_maps_kernels_into_jaxgrasp(tmp_path):
     assert "jaxgrasp/kernels/__init__.py" in names and "jaxgrasp/kernels/transforms.py" in names
     assert "jaxgrasp/grasp.py" in names and "jaxgrasp/camera.py" in names
     assert not any(n.startswith("kernels/") for n in names)
+    # every module of the source tree is in the wheel (a new subpackage must be listed in pyproject.toml)
+    expected = {f"jaxgrasp/{p.relative_to(REPO / 'jaxgrasp').as_posix()}" for p in (REPO / "jaxgrasp").rglob("*.py")}
+    expected |= {f"jaxgrasp/kernels/{p.name}" for p in (REPO / "kernels").glob("*.py")}
+    assert expected <= set(names), sorted(expected - set(names))
     out = subprocess.run(
         [sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target", str(tmp_path / "site"), str(wheel)],
         capture_output=True, text=True, timeout=300, cwd=tmp_path,

@@ -1,0 +1,13 @@
+"""Offline data generation for the synthetic GraspNet-1Billion-style dataset.
+
+Plain numpy / trimesh / MuJoCo code (not jitted): it writes the files that the
+jitted training pipeline later reads. One stage a module (ARCHITECTURE.md):
+
+- ``jaxgrasp.data.objects``  stage 1: procedural and external object meshes
+                             (watertight, metres), their convex parts for
+                             physics, mass properties, tool functional labels,
+                             the seen / similar / novel catalogue, PLY/OBJ export.
+
+Importing ``jaxgrasp.data`` is cheap: import the submodule you need
+(``from jaxgrasp.data import objects``); it pulls in trimesh.
+"""
