@@ -7,6 +7,9 @@ jitted training pipeline later reads. One stage a module (ARCHITECTURE.md):
                              (watertight, metres), their convex parts for
                              physics, mass properties, tool functional labels,
                              the seen / similar / novel catalogue, PLY/OBJ export.
+- ``jaxgrasp.data.scenes``   stage 2: 1-10 objects dropped on the table and
+                             settled with C MuJoCo; poses object-to-table,
+                             interpenetration checked by MuJoCo and on meshes.
 
 Importing ``jaxgrasp.data`` is cheap: import the submodule you need
 (``from jaxgrasp.data import objects``); it pulls in trimesh.
