@@ -25,7 +25,7 @@ sys.path[:0] = [str(HERE), str(HERE.parent)]
 
 from _harness import device_description, print_table, run_cases  # noqa: E402
 
-MODULES = ("sampling", "grouping", "eigh", "heatmap", "nms", "voxel")
+MODULES = ("sampling", "grouping", "eigh", "heatmap", "nms", "voxel", "mesh")
 
 
 def main(argv=None) -> int:

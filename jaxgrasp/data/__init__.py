@@ -10,6 +10,8 @@ jitted training pipeline later reads. One stage a module (ARCHITECTURE.md):
 - ``jaxgrasp.data.scenes``   stage 2: 1-10 objects dropped on the table and
                              settled with C MuJoCo; poses object-to-table,
                              interpenetration checked by MuJoCo and on meshes.
+- ``jaxgrasp.data.sdf``      `textured.sdf` (SDFGen text format, x fastest) computed
+                             with the JAX mesh kernels; read / trilinear lookup.
 
 Importing ``jaxgrasp.data`` is cheap: import the submodule you need
 (``from jaxgrasp.data import objects``); it pulls in trimesh.
