@@ -2,16 +2,23 @@
 
 Groups (B clouds of N points, M centres each; paper size B=4, N=20,000, M=1,024):
   ball_query K=64 r=0.05 (index order)   numpy | open3d radius search | naive JAX | jaxgrasp
-  ball_query K=64 r=0.05 (nearest)       numpy | open3d hybrid search | naive JAX | jaxgrasp
+  ball_query K=64 r=0.05 (nearest)       numpy | open3d hybrid search | naive JAX |
+                                         [CPU: jaxgrasp brute-force form] | jaxgrasp
   cylinder_query K=16 r=0.05 h(-0.02,0.04)  numpy | naive JAX | jaxgrasp
   multi-scale cylinder (MSGeoGrasp)     numpy | jaxgrasp 4 x cylinder_query | jaxgrasp multi-scale
-  knn k=16                              numpy | open3d KDTreeFlann knn | naive JAX | jaxgrasp
+  knn k=16                              numpy | open3d KDTreeFlann knn | naive JAX |
+                                         [CPU: jaxgrasp brute-force form] | jaxgrasp
 
 numpy baselines are vectorised over chunks of 64 centres (partition + sort of the
 chunk's (64, N) keys). open3d cases build the KD-tree of each cloud inside the timed
 call (a new cloud every frame) and query one centre at a time from Python.
 naive JAX: index order by cumsum of the (M, N) hit mask + searchsorted per slot;
 nearest / knn by lax.top_k over the full (M, N) distance rows.
+On the CPU, knn and nearest ball queries prune (Morton-sorted blocks, see
+kernels/grouping.py); "jaxgrasp brute-force form" is their GPU branch run on the CPU
+(checked equal bit for bit). Seen 2026-12-13 on this 2-core CPU (jax 0.9.2, best of
+5 rounds, other jobs running): knn k=16 12.3 ms (brute-force form 70, open3d 32.6),
+ball K=64 nearest 21.9 ms (brute-force form 173, open3d 51.4).
 
 Run alone for GPU work: `PYTHONPATH=.:bench python bench/_kernels_grouping.py [--small]
 [--with-numpy]` checks, then prints pipelined timings (50 calls in flight, hiding
@@ -215,6 +222,23 @@ def naive_knn(p, c):
     return -neg, idx
 
 
+# ----------------------------------------------------------------- jaxgrasp's brute-force form
+# The GPU branch of knn / order="nearest" (one pass over all pairs + top_k), forced on
+# any backend: on the CPU the ops prune instead (same results); this shows the gap.
+
+
+def brute_knn(p, c):
+    coords, valid, w = G._pad_points(p, None, K_KNN)
+    sq, idx = G._knn_brute(c, coords, valid, w, K_KNN)
+    real = sq < jnp.inf
+    return G.Knn(jnp.where(real, sq, jnp.inf), jnp.where(real, idx, p.shape[0]).astype(jnp.int32))
+
+
+def brute_ball_nearest(p, c):
+    coords, valid, w = G._pad_points(p, None, K_BALL)
+    return G._finish(*G._ball_nearest_brute(coords, valid, w, c, jnp.float32(RADIUS) * jnp.float32(RADIUS), K_BALL), K_BALL)
+
+
 # ----------------------------------------------------------------- cases
 
 
@@ -241,6 +265,8 @@ def cases(small: bool = False) -> list[Case]:
     ms = jax.jit(jax.vmap(lambda p, c, r: G.multi_scale_cylinder_query(p, c, r, MS_RADII, MS_K, HMIN, HMAX)))
     kn = jax.jit(jax.vmap(lambda p, c: G.knn(c, p, K_KNN)))
     nv_bi, nv_bn, nv_ci, nv_kn = (jax.jit(jax.vmap(f)) for f in (naive_ball_index, naive_ball_nearest, naive_cyl_index, naive_knn))
+    bf_bn, bf_kn = jax.jit(jax.vmap(brute_ball_nearest)), jax.jit(jax.vmap(brute_knn))
+    cpu = jax.default_backend() == "cpu"  # where the ops prune, so the brute-force form differs
 
     # ---- ball query, index order
     g = f"ball_query K={K_BALL} r={RADIUS} index B={b} N={n} M={m}"
@@ -273,6 +299,10 @@ def cases(small: bool = False) -> list[Case]:
         _check(g + " open3d hybrid (set) == jaxgrasp", bad <= max(1, q // 1000), f"({bad} of {q} rows differ: float64 boundary)")
         out.append(Case(g, "open3d KDTree hybrid, per query", lambda: o3d_hybrid(pts, ctr, RADIUS, K_BALL), q))
     out.append(Case(g, "naive JAX (full-row top_k)", lambda: nv_bn(P, C), q))
+    if cpu:
+        bf = bf_bn(P, C)
+        _check(g + " jaxgrasp (pruned) == its brute-force form", all(np.array_equal(x, y) for x, y in zip(res, bf)), "(bit for bit)")
+        out.append(Case(g, "jaxgrasp brute-force form (the GPU branch) jit", lambda: bf_bn(P, C), q))
     out.append(Case(g, "jaxgrasp jit", lambda: ball_n(P, C), q))
 
     # ---- cylinder query
@@ -313,6 +343,10 @@ def cases(small: bool = False) -> list[Case]:
         _check(g + " open3d knn (set) == jaxgrasp", bad <= max(1, q // 1000), f"({bad} of {q} rows differ: float64 near-ties)")
         out.append(Case(g, "open3d KDTree knn, per query", lambda: o3d_knn(pts, ctr, K_KNN), q))
     out.append(Case(g, "naive JAX (full-row top_k)", lambda: nv_kn(P, C), q))
+    if cpu:
+        bf = bf_kn(P, C)
+        _check(g + " jaxgrasp (pruned) == its brute-force form", all(np.array_equal(x, y) for x, y in zip(res, bf)), "(bit for bit)")
+        out.append(Case(g, "jaxgrasp brute-force form (the GPU branch) jit", lambda: bf_kn(P, C), q))
     out.append(Case(g, "jaxgrasp jit", lambda: kn(P, C), q))
     return out
 

@@ -10,7 +10,14 @@ MinkUNet14 backbone of GSNet / EconomicGrasp takes them):
   kernel_map 3^3 / 5^3        numpy searchsorted of each offset's packed keys
                               into the sorted keys | jaxgrasp kernel_map (jit)
   downsample stride 2         numpy np.unique of floor(c / 2) keys + child map |
-                              jaxgrasp downsample (jit)
+                              jaxgrasp downsample (jit) | the same with the set
+                              stored at a capacity just above its voxel count
+
+downsample stays slower than numpy on the CPU (2 cores, 2026-12-13: 0.98 ms vs
+0.43 ms; 1.35 ms before the CPU-only unstable sort and the merged count/sum
+scatter): it works on the 20,000 static slots where numpy sees the 7,092 voxels
+(at capacity 7,168 it takes ~0.54 ms), and its ~40 small XLA:CPU kernels cost
+~20 us each whatever their size; the key sort alone is 0.26 ms.
 
 Checks (exact, integer results): voxel coordinates, point -> voxel slots,
 per-voxel counts (means within 1e-6 m); kernel and child maps entry by entry.
@@ -172,4 +179,13 @@ def cases(small: bool = False) -> list[Case]:
     print(f"check downsample: {ncv} coarse voxels, coords/parents/children {'equal' if ok else 'DIFFER'}")
     assert ok
     out.append(Case(group, "jaxgrasp downsample (jit)", lambda: ds(coords, valid), nv))
+    # the same set stored at a capacity just above its count: what the static capacity costs
+    cap_t = -(-nv // 256) * 256
+    tight = jax.jit(lambda p: V.voxelize(p, VOXEL, cap_t))(pj)
+    ct, cht = ds(tight.coords, tight.valid)
+    ok = (int(ct.count) == ncv and (np.asarray(ct.coords)[:ncv] == dc).all()
+          and (np.asarray(ct.point_to_voxel)[:nv] == dpar).all() and (np.where(np.asarray(cht)[:ncv] == cap_t, nv, np.asarray(cht)[:ncv]) == dch).all())
+    print(f"check downsample at capacity {cap_t}: coords/parents/children {'equal' if ok else 'DIFFER'}")
+    assert ok
+    out.append(Case(group, f"jaxgrasp downsample (jit), set stored at capacity {cap_t}", lambda: ds(tight.coords, tight.valid), nv))
     return out

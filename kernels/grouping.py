@@ -25,6 +25,14 @@ reductions have a per-backend form, chosen with ``lax.platform_dependent``
 (same bits on every backend; the tests check every form): XLA:CPU gets a
 variadic reduction and int32 minima, GPUs an interleaved pack and float minima.
 
+On the CPU, knn and order="nearest" ball queries over clouds of more than a
+few thousand points instead prune (see "CPU: pruned exact search" below): the
+cloud is sorted along a Morton curve into 32-point blocks with bounding boxes,
+each query examines only the blocks that can hold a result, and the few queries
+where a static capacity overflows are recomputed by the brute-force form. The
+results are the brute-force ones bit for bit (XLA:CPU's ``top_k`` is a sort per
+row, so the GPU form costs ~5x open3d's KD-tree there; pruned, ~0.4x).
+
 Conventions (the pointnet2 / graspnet-baseline CUDA ops, so ported PyTorch models
 match index for index):
 
@@ -362,6 +370,351 @@ def _ball_keys(coords, valid, centers, r2):
     return d2, valid[None, :] & (d2 < r2)
 
 
+# --------------------------------------------------------- CPU: pruned exact search
+#
+# On XLA:CPU the one pass over all (centre, point) pairs above is cheap (~0.1 ns a
+# pair), but ``top_k`` is a sort per row (~5 us a row of 600) and integer sums over
+# long rows are slow, so knn and order="nearest" ball queries take this route on the
+# CPU (same results bit for bit; tests check both):
+#
+# 1. The cloud is sorted along a Morton curve (one key-only int32 sort of
+#    ``code << ib | index``) so that 32-point blocks are compact, and each block gets
+#    the bounding box of its valid, finite points (valid points sort first).
+# 2. Per query, a lower bound of the squared distance to every box, computed with the
+#    same float32 operations as the distance itself, so (rounding being monotone) it
+#    never exceeds the distance computed for any point of the box. The blocks with
+#    bound <= theta are gathered (at most L of them), with theta = r^2 (ball) or an
+#    estimate of the k-th distance (knn: the k-th smallest among the points of the
+#    few blocks around the query's place on the Morton curve, rounded up to a level).
+# 3. Among those candidates, a threshold tau <= theta is picked from G geometric
+#    levels (counted with packed bits) such that at least k keys are <= tau; those
+#    (at most S) survivors are ranked exactly by (distance, original index) by
+#    counting, giving the k smallest in order.
+#
+# Exactness: a point outside the chosen blocks has distance >= its box's bound >
+# theta. If the candidates hold >= k keys <= theta (checked), the true k-th key is
+# <= theta, so such a point is strictly worse than the k-th and cannot be a result,
+# whatever the tie rule. (knn with theta = inf: every non-empty block is taken.) The
+# survivors hold every candidate key <= tau, and tau >= the k-th key. Queries where a
+# capacity overflows (more than L blocks, more than S survivors) or the count check
+# fails are recomputed by the brute-force form in chunks of _FALLBACK_CHUNK queries
+# (a while_loop, so a batch without such queries never runs it).
+
+_LB_SHRINK = np.float32(1.0 - 2.0**-20)  # slack for a fused multiply-add in either form
+_FALLBACK_CHUNK = 32
+
+
+class _Cloud(NamedTuple):
+    """A cloud sorted along a Morton curve in 32-point blocks (CPU search)."""
+
+    xyz: tuple  # 3 x (W + 1, 32) float32 sorted coordinates; row W is an empty block
+    ok: jax.Array  # (W + 1, 32) bool: valid and finite
+    orig: jax.Array  # (W + 1, 32) int32 index into the padded input cloud
+    lo: tuple  # 3 x (Wp,) float32 box minima, +inf for empty blocks (Wp = W rounded up to 32)
+    hi: tuple  # 3 x (Wp,) float32 box maxima, -inf for empty blocks
+    keys: jax.Array  # (32 W,) int32 sorted keys, code << ib | index
+    nblk: jax.Array  # () int32 non-empty blocks (they come first)
+    origin: tuple  # 3 x () float32, and scale (), for the Morton codes of queries
+    scale: jax.Array
+
+
+def _materialize(x: jax.Array) -> jax.Array:
+    """x unchanged, but computed once into memory: a reduction is never fused into its
+    consumers, whereas XLA:CPU would recompute a cheap elementwise producer inside an
+    (R, S, S) consumer (and drops optimization barriers before fusion)."""
+    fill = False if x.dtype == jnp.bool_ else (-jnp.inf if jnp.issubdtype(x.dtype, jnp.floating) else jnp.iinfo(x.dtype).min)
+    return jnp.max(jnp.stack([x, jnp.full_like(x, fill)], axis=-1), axis=-1)
+
+
+def _morton_bits(w: int) -> tuple[int, int]:
+    """(index bits, code bits per axis) for a padded cloud of 32 w points."""
+    ib = max(1, (_WORD * w - 1).bit_length())
+    return ib, max(0, min(10, (30 - ib) // 3))
+
+
+def _pruning_pays(w: int) -> bool:
+    """Static gate: a cloud of >= 96 blocks (> 3,040 points) and room in an int32 key
+    for a Morton code. The pruned route is faster from ~1,000 points on (it also
+    avoids ``top_k``), but compiles in ~3 s against ~0.3 s, so small clouds keep the
+    brute-force form."""
+    _, b = _morton_bits(w)
+    return w >= 3 * _WORD and b >= 2
+
+
+def _spread3(c: jax.Array) -> jax.Array:
+    """10-bit int32 -> its bits at positions 0, 3, 6, ... (int32)."""
+    x = c.astype(jnp.uint32) & jnp.uint32(0x3FF)
+    for shift, m in ((16, 0xFF0000FF), (8, 0x0300F00F), (4, 0x030C30C3), (2, 0x09249249)):
+        x = (x ^ (x << shift)) & jnp.uint32(m)
+    return x.astype(jnp.int32)
+
+
+def _morton(xs, origin, scale, b: int) -> jax.Array:
+    code = jnp.zeros(xs[0].shape, jnp.int32)
+    for ax in range(3):
+        t = (xs[ax] - origin[ax]) * scale
+        c = jnp.clip(jnp.where(jnp.isfinite(t), t, 0.0), 0, 2**b - 1).astype(jnp.int32)
+        code = code | (_spread3(c) << (2 - ax))
+    return code
+
+
+def _sort_cloud(coords, valid: jax.Array, w: int) -> _Cloud:
+    ib, b = _morton_bits(w)
+    ok = valid & jnp.isfinite(coords[0]) & jnp.isfinite(coords[1]) & jnp.isfinite(coords[2])
+    inf = jnp.float32(np.inf)
+    origin = tuple(jnp.min(jnp.where(ok, a, inf)) for a in coords)
+    top = tuple(jnp.max(jnp.where(ok, a, -inf)) for a in coords)
+    ext = jnp.maximum(jnp.maximum(top[0] - origin[0], top[1] - origin[1]), top[2] - origin[2])
+    scale = jnp.where(jnp.isfinite(ext) & (ext > 0), jnp.float32(2.0**b) / ext, 0.0)
+    origin = tuple(jnp.where(jnp.isfinite(o), o, 0.0) for o in origin)
+    sentinel = 1 << (3 * b)  # past every code: invalid points sort last
+    code = jnp.where(ok, _morton(coords, origin, scale, b), sentinel)
+    keys = lax.sort((code << ib) | jnp.arange(_WORD * w, dtype=jnp.int32), is_stable=False)  # distinct keys
+    perm = keys & ((1 << ib) - 1)
+    sok = keys < (sentinel << ib)
+
+    def blocks(a, fill):
+        return jnp.concatenate([a.reshape(w, _WORD), jnp.full((1, _WORD), fill, a.dtype)])
+
+    xyz = tuple(blocks(a[perm], 0) for a in coords)
+    okb = blocks(sok, False)
+    wp = -(-w // _WORD) * _WORD
+    lo = tuple(jnp.min(jnp.where(okb, a, inf)[:w], axis=1) for a in xyz)
+    hi = tuple(jnp.max(jnp.where(okb, a, -inf)[:w], axis=1) for a in xyz)
+    # padded to whole words and materialised (a pad fused into the (M, W) pass is slow)
+    lo = tuple(_materialize(jnp.pad(a, (0, wp - w), constant_values=np.inf)) for a in lo)
+    hi = tuple(_materialize(jnp.pad(a, (0, wp - w), constant_values=-np.inf)) for a in hi)
+    nblk = (jnp.sum(sok.astype(jnp.int32)) + _WORD - 1) // _WORD
+    return _Cloud(xyz, okb, blocks(perm, 0), lo, hi, keys, nblk, origin, scale)
+
+
+def _box_bound(cloud: _Cloud, q: jax.Array) -> jax.Array:
+    """(R, 3) queries -> (R, Wp) lower bound of ``_sq_dist`` to each block's points,
+    shrunk by _LB_SHRINK; +inf for empty blocks."""
+    g = []
+    for ax in range(3):
+        qa = q[:, ax : ax + 1]
+        g.append(jnp.maximum(jnp.maximum(cloud.lo[ax][None, :] - qa, qa - cloud.hi[ax][None, :]), 0.0))
+    return (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]) * _LB_SHRINK
+
+
+def _block_sq_dist(cloud: _Cloud, blk: jax.Array, q: jax.Array):
+    """blk (R, l) block ids -> squared distances (R, l * 32) and ok mask, the same
+    formula as the brute-force forms (gathered inside the consumer's fused loop)."""
+    x, y, z, ok = (a[blk] for a in (*cloud.xyz, cloud.ok))
+    d = _sq_dist(x, y, z, q[:, 0, None, None], q[:, 1, None, None], q[:, 2, None, None])
+    r = blk.shape[0]
+    return d.reshape(r, -1), ok.reshape(r, -1)
+
+
+def _popsum(words: jax.Array) -> jax.Array:
+    """(..., n) uint32 -> (...,) int32 total of set bits."""
+    pc = lax.population_count(words).astype(jnp.int32)
+    n = pc.shape[-1]
+    if n > _WORD and n % _WORD == 0:
+        pc = jnp.sum(pc.reshape(pc.shape[:-1] + (n // _WORD, _WORD)), axis=-1)
+    return jnp.sum(pc, axis=-1)
+
+
+def _count_true(mask: jax.Array) -> jax.Array:
+    """(..., 32 n) bool -> (...,) int32, via packed words (XLA:CPU's long int sums are slow)."""
+    return _popsum(_pack(mask, mask.shape[-1] // _WORD))
+
+
+def _first_set(words: jax.Array, s: int) -> tuple[jax.Array, jax.Array]:
+    """Positions of the first s set bits of each row of (R, n) uint32 words (bit j of
+    word i is position 32 i + j): (R, s) int32, -1 past the row's total; total (R,)."""
+    n = words.shape[1]
+    npd = -(-n // _WORD) * _WORD
+    if npd != n:
+        words = jnp.pad(words, ((0, 0), (0, npd - n)))
+    pc = lax.population_count(words).astype(jnp.int32)
+    tri = jnp.asarray(np.triu(np.ones((npd, npd), np.float32)))  # exact for counts < 2^24
+    cs = jnp.dot(pc.astype(jnp.float32), tri, precision=lax.Precision.HIGHEST).astype(jnp.int32)
+    total = cs[:, -1]
+    j = jnp.arange(s, dtype=jnp.int32)
+    wi = jnp.minimum(_count_true(cs[:, None, :] <= j[None, :, None]), npd - 1)  # word of set bit j
+    word = jnp.take_along_axis(words, wi, axis=1)
+    before = jnp.take_along_axis(cs - pc, wi, axis=1)
+    pos = wi * _WORD + _select_bit(word, j[None, :] - before)
+    return jnp.where(j[None, :] < total[:, None], pos, -1), total
+
+
+def _level_masks(key: jax.Array, taus: jax.Array) -> list[jax.Array]:
+    fin = key < jnp.inf
+    return [fin & (key <= taus[:, g, None]) for g in range(taus.shape[1])]
+
+
+def _pick_level(key: jax.Array, taus: jax.Array, need: int):
+    """key (R, 32 n) float32, taus (R, G) non-increasing thresholds. The last level
+    whose count of finite keys <= tau is >= need (level 0 if none): its packed words
+    (R, n), its tau (R,), its count (R,), and the count at level 0 (R,)."""
+    masks = _level_masks(key, taus)
+    words = _pack_variadic(masks, key.shape[-1] // _WORD)
+    cnts = [_popsum(wd) for wd in words]
+    gi = jnp.zeros(key.shape[:1], jnp.int32)
+    for g in range(1, len(cnts)):
+        gi = gi + (cnts[g] >= need).astype(jnp.int32)  # counts are non-increasing in g
+    chosen, tau, cnt = words[0], taus[:, 0], cnts[0]
+    for g in range(1, len(cnts)):
+        at = gi == g
+        chosen = jnp.where(at[:, None], words[g], chosen)
+        tau = jnp.where(at, taus[:, g], tau)
+        cnt = jnp.where(at, cnts[g], cnt)
+    return chosen, tau, cnt, cnts[0]
+
+
+def _max_rows(ops: tuple, init) -> tuple:
+    """Variadic max over the last axis (a multiple of 32) in two steps of <= 32: XLA:CPU
+    rewrites longer reductions into a slow reduce-window."""
+    shape = ops[0].shape
+    n = shape[-1]
+
+    def red(xs, axis):
+        return lax.reduce(xs, tuple(jnp.asarray(init, x.dtype) for x in xs),
+                          lambda a, b: tuple(jnp.maximum(u, v) for u, v in zip(a, b)), (axis,))
+
+    if n > _WORD:
+        ops = red(tuple(x.reshape(shape[:-1] + (n // _WORD, _WORD)) for x in ops), len(shape))
+    return red(tuple(ops), len(shape) - 1)
+
+
+def _rank_select(sk: jax.Array, oi: jax.Array, ok: jax.Array, k: int, n: int):
+    """(R, S) keys >= 0, original indices, real-slot mask (S a multiple of 32) -> the
+    k smallest by (key, index), ascending: keys (R, k) (+inf past the real ones) and
+    indices (R, k) int32 (n there). Ranks by counting, on packed bits."""
+    r, s = sk.shape
+    kb = lax.bitcast_convert_type(jnp.where(ok, sk, jnp.inf), jnp.int32)  # monotone for keys >= 0
+    kb, oi, ok = _materialize(kb), _materialize(oi), _materialize(ok)  # once, not per pair below
+    a, b = kb[:, :, None], kb[:, None, :]
+    before = ok[:, None, :] & ((b < a) | ((b == a) & (oi[:, None, :] < oi[:, :, None])))
+    rank = jnp.where(ok, _count_true(before), s + k)  # (R, S); distinct among real slots
+    neg = jnp.int32(-1)
+    if s == _WORD:  # slot r <- the entry of rank r: one variadic max over the 32 entries
+        at = rank[:, None, :] == jnp.arange(k, dtype=jnp.int32)[None, :, None]  # (R, k, S)
+        kk, ii = _max_rows((jnp.where(at, kb[:, None, :], neg), jnp.where(at, oi[:, None, :], neg)), neg)
+    else:  # a scatter (XLA:CPU turns the (R, k, S) form into a slow reduce-window)
+        rows = jnp.arange(r, dtype=jnp.int32)[:, None]
+        slot = jnp.minimum(rank, k)
+        kk = jnp.full((r, k + 1), neg).at[rows, slot].set(kb)[:, :k]
+        ii = jnp.full((r, k + 1), neg).at[rows, slot].set(oi)[:, :k]
+    found = ii >= 0
+    return jnp.where(found, lax.bitcast_convert_type(kk, jnp.float32), jnp.inf), jnp.where(found, ii, n)
+
+
+def _survivors(cloud: _Cloud, blk: jax.Array, words: jax.Array, q: jax.Array, s: int):
+    """The (at most s) candidates flagged in words (R, L): their distances (R, s),
+    original indices (R, s), real-slot mask (R, s) and count (R,)."""
+    pos, total = _first_set(words, s)
+    real = pos >= 0
+    pos = jnp.maximum(pos, 0)
+    flat = jnp.take_along_axis(blk, pos // _WORD, axis=1) * _WORD + pos % _WORD
+    x, y, z = (a.reshape(-1)[flat] for a in cloud.xyz)
+    d = _sq_dist(x, y, z, q[:, 0:1], q[:, 1:2], q[:, 2:3])
+    return d, cloud.orig.reshape(-1)[flat], real, total
+
+
+def _take_blocks(cloud: _Cloud, bound: jax.Array, theta: jax.Array, blocks: int, strict: bool):
+    """Blocks with bound <= theta (< theta if strict), in block order: ids (R, blocks)
+    (the empty block past the count) and count (R,). A bound of +inf (an empty block,
+    or one whose distances all overflow) never holds a result: not taken."""
+    sel = (bound < theta[:, None] if strict else bound <= theta[:, None]) & (bound < jnp.inf)
+    pos, total = _first_set(_pack(sel, sel.shape[1] // _WORD), min(blocks, sel.shape[1]))
+    empty = cloud.ok.shape[0] - 1
+    return jnp.where(pos >= 0, pos, empty), total
+
+
+def _search_sorted(keys: jax.Array, queries: jax.Array) -> jax.Array:
+    """Left insertion points of int32 queries in sorted int32 keys (unrolled binary search)."""
+    n = keys.shape[0]
+    p2 = 1 << n.bit_length()
+    kp = jnp.concatenate([keys, jnp.full((p2 - n,), np.iinfo(np.int32).max, jnp.int32)])
+    pos = jnp.zeros(queries.shape, jnp.int32)
+    step = p2 // 2
+    while step >= 1:
+        pos = jnp.where(kp[pos + (step - 1)] < queries, pos + step, pos)
+        step //= 2
+    return pos
+
+
+def _knn_params(k: int) -> tuple[int, int, int]:
+    """(blocks L, survivors S, stage-1 blocks) for knn with k neighbours."""
+    return max(32, -(-2 * k // _WORD) * _WORD), -(-(k + k // 2 + 8) // _WORD) * _WORD, max(3, -(-k // _WORD) + 2)
+
+
+def _knn_pruned(q, coords, valid, w: int, k: int, n: int, blocks: int, survivors: int, near: int):
+    """CPU knn over the sorted cloud: (sq (M, k), idx (M, k) int32, exact (M,) bool)."""
+    cloud = _sort_cloud(coords, valid, w)
+    ib, b = _morton_bits(w)
+    inf = jnp.float32(np.inf)
+    # stage 1: theta from the `near` blocks around the query's place on the curve
+    qkey = _morton((q[:, 0], q[:, 1], q[:, 2]), cloud.origin, cloud.scale, b) << ib
+    start = jnp.clip(_search_sorted(cloud.keys, qkey) // _WORD - near // 2, 0, jnp.maximum(cloud.nblk - near, 0))
+    blk1 = start[:, None] + jnp.arange(near, dtype=jnp.int32)[None, :]
+    blk1 = jnp.where(blk1 < cloud.nblk, blk1, w)
+    d1, ok1 = _block_sq_dist(cloud, blk1, q)
+    key1 = jnp.where(ok1 & (d1 < inf), d1, inf)
+    (top,) = _max_rows((lax.bitcast_convert_type(jnp.where(key1 < inf, key1, 0.0), jnp.int32),), 0)
+    top = lax.bitcast_convert_type(top, jnp.float32)  # the largest finite key (bits monotone)
+    _, t_a, _, c1 = _pick_level(key1, top[:, None] * jnp.asarray(0.5 ** np.arange(8), jnp.float32)[None, :], k)
+    _, t_b, _, _ = _pick_level(key1, t_a[:, None] * jnp.asarray(2.0 ** (-np.arange(4) / 4), jnp.float32)[None, :], k)
+    theta = jnp.where(c1 >= k, t_b, inf)
+    # stage 2: every block that may hold a key <= theta
+    blk, nsel = _take_blocks(cloud, _box_bound(cloud, q), theta, blocks, strict=False)
+
+    d2, ok2 = _block_sq_dist(cloud, blk, q)
+    key2 = jnp.where(ok2 & (d2 < inf), d2, inf)
+    taus = theta[:, None] * jnp.asarray(0.5 ** (np.arange(8) / 2), jnp.float32)[None, :]
+    words, _, _, c0 = _pick_level(key2, taus, k)
+    sd, so, sreal, nsurv = _survivors(cloud, blk, words, q, survivors)
+    sq, idx = _rank_select(sd, so, sreal & (sd < inf), k, n)
+    exact = (nsel <= blocks) & (nsurv <= survivors) & ((c0 >= k) | (theta == inf))
+    return sq, idx, exact
+
+
+def _ball_params(k: int) -> tuple[int, int]:
+    """(blocks L, survivors S) for a nearest ball query of capacity k."""
+    return 64 if k <= 64 else -(-2 * k // _WORD) * _WORD, -(-(k + k // 2) // _WORD) * _WORD
+
+
+def _ball_pruned(ctr, coords, valid, w: int, r2, k: int, n: int, blocks: int, survivors: int):
+    """CPU nearest ball query: (idx (M, k) int32 ascending, n past the hits; hits (M,);
+    exact (M,) bool)."""
+    cloud = _sort_cloud(coords, valid, w)
+    m = ctr.shape[0]
+    theta = jnp.broadcast_to(r2, (m,))
+    blk, nsel = _take_blocks(cloud, _box_bound(cloud, ctr), theta, blocks, strict=True)
+    d, ok = _block_sq_dist(cloud, blk, ctr)
+    key = jnp.where(ok & (d < r2), d, jnp.inf)
+    taus = theta[:, None] * jnp.asarray(0.5 ** (np.arange(12) / 4), jnp.float32)[None, :]
+    words, _, _, hits = _pick_level(key, taus, k)
+    sd, so, sreal, nsurv = _survivors(cloud, blk, words, ctr, survivors)
+    _, idx = _rank_select(sd, so, sreal & (sd < r2), k, n)
+    exact = (nsel <= blocks) & (nsurv <= survivors)
+    return idx, hits, exact
+
+
+def _fallback(todo: jax.Array, outs: tuple, fn, chunk: int = _FALLBACK_CHUNK) -> tuple:
+    """Recompute the rows flagged in todo (M,) with fn(ids (F,)) -> tuple of (F, ...)
+    arrays, F rows at a time, into outs (tuple of (M, ...) arrays). A while_loop: no
+    iteration when nothing is flagged (under vmap, while any batch member has some)."""
+    m = todo.shape[0]
+    if m == 0:
+        return outs
+    f = min(chunk, m)
+
+    def body(carry):
+        todo, outs = carry
+        rank = jnp.cumsum(todo.astype(jnp.int32)) - 1
+        slot = jnp.where(todo & (rank < f), rank, f)
+        ids = jnp.full((f + 1,), m, jnp.int32).at[slot].set(jnp.arange(m, dtype=jnp.int32))[:f]
+        res = fn(jnp.minimum(ids, m - 1))
+        outs = tuple(o.at[ids].set(r, mode="drop") for o, r in zip(outs, res))
+        return todo.at[ids].set(False, mode="drop"), outs
+
+    return lax.while_loop(lambda c: jnp.any(c[0]), body, (todo, outs))[1]
+
+
 # ---------------------------------------------------------------------------- ops
 
 
@@ -406,10 +759,28 @@ def ball_query(
     r2 = jnp.where(r > 0, r * r, 0.0)
 
     coords, valid, w = _pad_points(pts, msk, k if order == "nearest" else 1)
-    d2, hit = _ball_keys(coords, valid, ctr, r2)
     if order == "index":
+        _, hit = _ball_keys(coords, valid, ctr, r2)
         return _first_k(_pack(hit, w), k)
 
+    def default():
+        return _ball_nearest_brute(coords, valid, w, ctr, r2, k)
+
+    blocks, survivors = _ball_params(k)
+    if not _pruning_pays(w):
+        return _finish(*default(), k)
+
+    def cpu():  # pruned search (same result); see "CPU: pruned exact search"
+        idx, total, exact = _ball_pruned(ctr, coords, valid, w, r2, k, pts.shape[0], blocks, survivors)
+        chunk = lambda ids: _ball_nearest_brute(coords, valid, w, ctr[ids], r2, k)  # noqa: E731
+        return _fallback(~exact, (idx, total), chunk)
+
+    return _finish(*lax.platform_dependent(cpu=cpu, default=default), k)
+
+
+def _ball_nearest_brute(coords, valid, w, ctr, r2, k):
+    """order="nearest" by one pass over all pairs: (idx (M, k) int32, hits (M,) int32)."""
+    d2, hit = _ball_keys(coords, valid, ctr, r2)
     total = _popcount_total(_pack(hit, w))
     (block_min,) = _block_mins((hit,), d2, w)
 
@@ -419,7 +790,7 @@ def ball_query(
         return jnp.where(ok & (d < r2), d, jnp.inf)
 
     _, idx = _k_smallest(block_min, key_at, k)
-    return _finish(idx, total, k)
+    return idx, total
 
 
 def cylinder_query(
@@ -560,7 +931,7 @@ def knn(
     k: int,
     mask: jax.typing.ArrayLike | None = None,
 ) -> Knn:
-    """The k nearest points of each query (exact brute force).
+    """The k nearest points of each query (exact).
 
     Args:
       queries: (M, 3) float, any frame, metres.
@@ -587,6 +958,35 @@ def knn(
     k = _check_capacity("k", k, where)
     n = pts.shape[0]
     coords, valid, w = _pad_points(pts, msk, k)
+    blocks, survivors, near = _knn_params(k)
+
+    def default():
+        sq, idx = _knn_brute(q, coords, valid, w, k)
+        real = sq < jnp.inf
+        return jnp.where(real, sq, jnp.inf), jnp.where(real, idx, n).astype(jnp.int32)
+
+    if not _pruning_pays(w):
+        return Knn(*default())
+
+    def cpu():  # pruned search (same result); see "CPU: pruned exact search"
+        qs, cs = lax.stop_gradient(q), tuple(lax.stop_gradient(a) for a in coords)
+        _, idx, exact = _knn_pruned(qs, cs, valid, w, k, n, blocks, survivors, near)
+
+        def chunk(ids):
+            sq, ix = _knn_brute(qs[ids], cs, valid, w, k)
+            return (jnp.where(sq < jnp.inf, ix, n).astype(jnp.int32),)
+
+        (idx,) = _fallback(~exact, (idx,), chunk)
+        # the distances of the chosen points, by the same formula (and differentiable)
+        j = jnp.minimum(idx, n - 1)
+        sq = _sq_dist(coords[0][j], coords[1][j], coords[2][j], q[:, 0:1], q[:, 1:2], q[:, 2:3])
+        return jnp.where(idx < n, sq, jnp.inf), idx
+
+    return Knn(*lax.platform_dependent(cpu=cpu, default=default))
+
+
+def _knn_brute(q, coords, valid, w, k):
+    """knn by one pass over all pairs: (sq (M, k), idx (M, k)) before the padding fix-up."""
     px, py, pz = (a[None, :] for a in coords)
     qx, qy, qz = q[:, 0:1], q[:, 1:2], q[:, 2:3]
     d2 = _sq_dist(px, py, pz, qx, qy, qz)
@@ -597,6 +997,4 @@ def knn(
         d = _sq_dist(cx, cy, cz, qx, qy, qz)
         return jnp.where(ok & (d < jnp.inf), d, jnp.inf)
 
-    sq, idx = _k_smallest(block_min, key_at, k)
-    real = sq < jnp.inf
-    return Knn(jnp.where(real, sq, jnp.inf), jnp.where(real, idx, n).astype(jnp.int32))
+    return _k_smallest(block_min, key_at, k)

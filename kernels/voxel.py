@@ -193,6 +193,8 @@ def _pack(rel):
 def _origin(coords, ok):
     """Per-axis minimum over the ok rows (0 when none), int32 (3,)."""
     big = jnp.iinfo(jnp.int32).max
+    if coords.shape[0] == 0:  # an empty set (e.g. downsample of 0 slots)
+        return jnp.zeros((3,), jnp.int32)
     lo = jnp.min(jnp.where(ok[:, None], coords, big), axis=0)
     return jnp.where(jnp.any(ok), lo, 0).astype(jnp.int32)
 
@@ -242,10 +244,11 @@ def _searchsorted(keys, queries):
     return jax.lax.optimization_barrier(pos)
 
 
-def _group(coords, ok, capacity, values):
+def _group(coords, ok, capacity, values, unstable_on_cpu=False):
     """Unique voxels of integer coordinates.
 
-    coords (N, 3) int32, ok (N,) bool, values (N, 3) float32 to average.
+    coords (N, 3) int32, ok (N,) bool, values (N, 3) float32 to average;
+    unstable_on_cpu (static): sort with XLA:CPU's unstable sort (same result).
     """
     origin = _origin(coords, ok)
     rel = coords - origin
@@ -255,11 +258,18 @@ def _group(coords, ok, capacity, values):
     # Sort the keys alone (a key-only sort is several times faster than a
     # key + payload sort on XLA:CPU; XLA:GPU uses a radix sort either way),
     # then find each input's slot by binary search over the unique keys.
-    skeys = jax.lax.sort(keys)
+    # Equal keys are indistinguishable, so an unstable sort gives the same
+    # array. On XLA:CPU it is faster for the nearly sorted keys of a stored
+    # set (downsample: 0.26 vs 0.47 ms at 20,000 slots) and slower for the
+    # shuffled keys of a point cloud (1.0 vs 0.88 ms), so only there.
+    if unstable_on_cpu:
+        skeys = jax.lax.platform_dependent(keys, cpu=lambda k: jax.lax.sort(k, is_stable=False), default=jax.lax.sort)
+    else:
+        skeys = jax.lax.sort(keys)
     prev = jnp.concatenate([jnp.full((1,), -1, jnp.int32), skeys[:-1]])
     start = (skeys != prev) & (skeys < _SENTINEL_KEY)
     run = jnp.cumsum(start, dtype=jnp.int32) - 1
-    n_vox = jnp.sum(start, dtype=jnp.int32)
+    n_vox = run[-1] + 1 if keys.shape[0] else jnp.int32(0)  # (a separate sum is one more pass)
     count = jnp.minimum(n_vox, capacity).astype(jnp.int32)
     overflow = (n_vox - count).astype(jnp.int32)
     dst = jnp.where(start & (run < capacity), run, capacity)
@@ -269,9 +279,11 @@ def _group(coords, ok, capacity, values):
     hit = in_span & (pos < capacity)
     hit = hit & (vkeys[jnp.minimum(pos, capacity - 1)] == keys)
     p2v = jnp.where(hit, pos, capacity).astype(jnp.int32)
-    num = jnp.zeros((capacity,), jnp.int32).at[p2v].add(1, mode="drop")
-    sums = jnp.zeros((capacity, 3), jnp.float32).at[p2v].add(values, mode="drop")
-    mean = sums / jnp.maximum(num, 1)[:, None].astype(jnp.float32)
+    # counts and coordinate sums in one scatter (counts < 2**24 are exact in float32)
+    acc = jnp.zeros((capacity, 4), jnp.float32).at[p2v].add(
+        jnp.concatenate([values, jnp.ones_like(values[:, :1])], axis=1), mode="drop")
+    num = acc[:, 3].astype(jnp.int32)
+    mean = acc[:, :3] / jnp.maximum(acc[:, 3:], 1.0)
     r = jnp.stack([vkeys >> (2 * BITS), (vkeys >> BITS) & (SPAN - 1), vkeys & (SPAN - 1)], axis=-1)
     vcoords = jnp.where(valid[:, None], r + origin, 0).astype(jnp.int32)
     return Voxels(vcoords, valid, count, overflow, out_of_range, p2v, num, mean)
@@ -497,7 +509,7 @@ def downsample(
 def _downsample(coords, valid, s, capacity):
     cap_f = coords.shape[0]
     parent = jnp.floor_divide(coords, s)
-    coarse = _group(parent, valid, int(capacity), coords.astype(jnp.float32))
+    coarse = _group(parent, valid, int(capacity), coords.astype(jnp.float32), unstable_on_cpu=True)
     child = _child_index(coords - s * parent, s)
     dst = jnp.where(coarse.point_to_voxel < capacity, coarse.point_to_voxel, capacity)
     children = (

@@ -500,3 +500,209 @@ def test_backend_specific_reductions_agree(s):
     ref_min = np.where(bits, np.asarray(d2).reshape(5, w, 32)[None], np.inf).min(-1)
     for form in (G._block_mins_bits(hits, d2, w), G._block_mins_float(hits, d2, w), G._block_mins(hits, d2, w)):
         np.testing.assert_array_equal(np.array([np.asarray(x) for x in form]), ref_min)
+
+
+# ------------------------------------------------------------------ CPU pruned search
+# On the CPU, knn and order="nearest" ball queries over large enough clouds take a
+# pruned route (Morton-sorted blocks, box bounds, capped candidates, brute-force
+# fallback for the queries where a capacity overflows). It must give the brute-force
+# form's results (the GPU branch) bit for bit, ties included.
+
+
+@functools.lru_cache(maxsize=None)
+def _brute_knn_fn(k):
+    def f(q, p, mask):
+        coords, valid, w = G._pad_points(p, mask, k)
+        sq, idx = G._knn_brute(q, coords, valid, w, k)
+        real = sq < jnp.inf
+        return jnp.where(real, sq, jnp.inf), jnp.where(real, idx, p.shape[0])
+
+    return jax.jit(f)
+
+
+@functools.lru_cache(maxsize=None)
+def _brute_ball_fn(k):
+    def f(p, c, r, mask):
+        coords, valid, w = G._pad_points(p, mask, k)
+        return G._finish(*G._ball_nearest_brute(coords, valid, w, c, r * r, k), k)
+
+    return jax.jit(f)
+
+
+@functools.lru_cache(maxsize=None)
+def _pruned_exact_fn(k):
+    blocks, survivors, near = G._knn_params(k)
+
+    def f(q, p, mask):
+        coords, valid, w = G._pad_points(p, mask, k)
+        assert G._pruning_pays(w)
+        return G._knn_pruned(q, coords, valid, w, k, p.shape[0], blocks, survivors, near)[2]
+
+    return jax.jit(f)
+
+
+def _all(n):
+    return np.ones(n, bool)
+
+
+def _assert_same(a, b):
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+@pytest.mark.parametrize("k", [1, 16, 32])
+def test_knn_cpu_pruned_equals_brute_and_numpy(k):
+    rng = np.random.default_rng(100 + k)
+    pts, q = cloud(rng, 4200, 48)
+    q[:4] = pts[:4]  # queries on cloud points (distance 0)
+    q[4] += 0.5  # far outside the cloud
+    mask = rng.uniform(size=4200) < 0.6
+    res = knn(q, pts, k, mask=mask)
+    _assert_same(res, _brute_knn_fn(k)(q, pts, mask))
+    sq, idx = ref_knn(q, pts, k, mask=mask)
+    np.testing.assert_array_equal(np.asarray(res.indices), idx)
+    np.testing.assert_allclose(np.asarray(res.sq_dists), sq, rtol=_RTOL_SQ, atol=0)
+    if k == 16:
+        assert np.asarray(_pruned_exact_fn(k)(q, pts, mask)).mean() > 0.9  # the pruned pass did most
+
+
+def test_knn_cpu_pruned_ties_across_blocks():
+    # a shuffled grid with every point twice: exact ties in distance and duplicates,
+    # spread over many Morton blocks
+    rng = np.random.default_rng(101)
+    g = np.stack(np.meshgrid(*[np.arange(-6, 7)] * 3, indexing="ij"), -1).reshape(-1, 3) / 64.0
+    pts = np.concatenate([g, g])[rng.permutation(2 * len(g))[:4200]].astype(np.float32)
+    q = (np.concatenate([rng.integers(-6, 7, (38, 3)), rng.integers(-12, 13, (10, 3)) / 2]) / 64.0).astype(np.float32)
+    for k in (16, 32):  # both on the pruned route (L = 32 and 64 blocks)
+        res = knn(q, pts, k, mask=_all(len(pts)))
+        _assert_same(res, _brute_knn_fn(k)(q, pts, _all(len(pts))))
+        sq, idx = ref_knn(q, pts, k)
+        np.testing.assert_array_equal(np.asarray(res.indices), idx)
+        np.testing.assert_array_equal(np.asarray(res.sq_dists), sq)
+
+
+def test_knn_cpu_pruned_fallback_and_few_valid():
+    rng = np.random.default_rng(102)
+    # a tight cluster of 2000 points plus a sparse spread (4200 in all): near the
+    # cluster far more than L blocks lie within theta, so the fallback answers
+    pts = np.concatenate([rng.normal(0, 1e-5, (2000, 3)), rng.uniform(-1, 1, (2200, 3))]).astype(np.float32)
+    q = np.concatenate([pts[:24], pts[rng.choice(4200, 24)]]).astype(np.float32)
+    everything = _all(4200)
+    assert not np.asarray(_pruned_exact_fn(16)(q, pts, everything))[:24].all()  # the fallback ran
+    res = knn(q, pts, 16, mask=everything)
+    _assert_same(res, _brute_knn_fn(16)(q, pts, everything))
+    np.testing.assert_array_equal(np.asarray(res.indices), ref_knn(q, pts, 16)[1])
+    # fewer valid points than k on the pruned route: +inf and index N past them
+    mask = np.zeros(4200, bool)
+    mask[[3, 2100, 4100]] = True
+    res = knn(q, pts, 16, mask=mask)
+    _assert_same(res, _brute_knn_fn(16)(q, pts, mask))
+    assert np.all(np.isinf(np.asarray(res.sq_dists)[:, 3:])) and np.all(np.asarray(res.indices)[:, 3:] == 4200)
+    none = knn(q, pts, 16, mask=np.zeros(4200, bool))
+    assert np.all(np.isinf(np.asarray(none.sq_dists))) and np.all(np.asarray(none.indices) == 4200)
+
+
+def test_knn_cpu_forced_fallback(monkeypatch):
+    # capacities of 2 blocks / 32 survivors: nearly every query overflows and is
+    # answered by the fallback chunks (more than one chunk per cloud)
+    monkeypatch.setattr(G, "_knn_params", lambda k: (2, 32, 3))
+    rng = np.random.default_rng(103)
+    pts, q = cloud(rng, 3100, 70)
+    mask = rng.uniform(size=3100) < 0.8
+    res = jax.jit(lambda q, p, m: G.knn(q, p, 8, mask=m))(q, pts, mask)
+    _assert_same(res, _brute_knn_fn(8)(q, pts, mask))
+
+
+def test_knn_cpu_pruned_vmap_grad_and_nonfinite():
+    rng = np.random.default_rng(104)
+    clouds = [cloud(rng, 4200, 48) for _ in range(3)]
+    pts = np.stack([c[0] for c in clouds])
+    q = np.stack([c[1] for c in clouds])
+    pts[1, :2000] = rng.normal(0, 1e-5, (2000, 3))  # cloud 1 needs the fallback, the others hardly
+    q[1, :5] = pts[1, :5]
+    mask = np.ones((3, 4200), bool)
+    batched = jax.jit(jax.vmap(lambda q, p, m: G.knn(q, p, 16, mask=m)))(q, pts, mask)
+    for i in range(3):
+        one = knn(q[i], pts[i], 16, mask=mask[i])
+        _assert_same([x[i] for x in batched], one)
+        _assert_same(one, _brute_knn_fn(16)(q[i], pts[i], mask[i]))
+    # gradient of the distances: d/dq sum |q - p_j|^2 over the chosen j
+    f = jax.jit(jax.grad(lambda qq: jnp.sum(G.knn(qq, pts[0], 16, mask=mask[0]).sq_dists)))
+    idx = np.asarray(knn(q[0], pts[0], 16, mask=mask[0]).indices)
+    np.testing.assert_allclose(np.asarray(f(q[0])), 2 * (16 * q[0] - pts[0][idx].sum(1)), rtol=1e-4, atol=1e-5)
+    # non-finite points under jit count as masked
+    bad = pts[0].copy()
+    bad[::7, 1] = np.nan
+    bad[3::7, 2] = np.inf
+    res = knn(q[0], bad, 16, mask=mask[0])
+    keep = np.all(np.isfinite(bad), axis=1)
+    np.testing.assert_array_equal(np.asarray(res.indices), ref_knn(q[0], np.where(keep[:, None], bad, 0), 16, mask=keep)[1])
+    assert np.all(np.isfinite(np.asarray(res.sq_dists)))
+
+
+@pytest.mark.parametrize("k,r", [(1, 0.03), (16, 0.02), (64, 0.05)])
+def test_ball_nearest_cpu_pruned_equals_brute_and_numpy(k, r):
+    rng = np.random.default_rng(110 + k)
+    pts, ctr = cloud(rng, 5000, 40)
+    ctr[0] += 0.5  # no hit
+    ctr[1] = 0.115  # near a corner of the cloud: a few hits
+    mask = rng.uniform(size=5000) < 0.7
+    res = ball(pts, ctr, r, k, mask=mask, order="nearest")
+    _assert_same(res, _brute_ball_fn(k)(pts, ctr, np.float32(r), mask))
+    assert_grouped(res, ref_ball(pts, ctr, r, k, mask=mask, order="nearest"))
+    if k == 64:
+        assert np.any(np.asarray(res.hits) > k) and np.any((np.asarray(res.hits) < k) & (np.asarray(res.hits) > 0))
+
+
+def test_ball_nearest_cpu_pruned_ties_and_fallback(monkeypatch):
+    rng = np.random.default_rng(111)
+    g = np.stack(np.meshgrid(*[np.arange(-8, 9)] * 3, indexing="ij"), -1).reshape(-1, 3) / 64.0
+    pts = g[rng.permutation(len(g))].astype(np.float32)[:5000]  # 4913 points, equal distances galore
+    ctr = (rng.integers(-8, 9, (40, 3)) / 64.0).astype(np.float32)
+    everything = _all(len(pts))
+    for k in (64,):
+        res = ball(pts, ctr, 3.5 / 64, k, mask=everything, order="nearest")
+        _assert_same(res, _brute_ball_fn(k)(pts, ctr, np.float32(3.5 / 64), everything))
+        assert_grouped(res, ref_ball(pts, ctr, 3.5 / 64, k, order="nearest"))
+    # capacities of 2 blocks: every centre overflows, the fallback answers
+    monkeypatch.setattr(G, "_ball_params", lambda k: (2, 96))
+    res = jax.jit(lambda p, c, m: G.ball_query(p, c, 3.5 / 64, 64, mask=m, order="nearest"))(pts, ctr, everything)
+    _assert_same(res, _brute_ball_fn(64)(pts, ctr, np.float32(3.5 / 64), everything))
+
+
+@settings(max_examples=30, deadline=None, derandomize=True)
+@given(seed=st.integers(0, 2**31 - 1), scale=st.sampled_from([1e-3, 1.0, 1e3]))
+def test_box_bound_never_exceeds_a_distance(seed, scale):
+    # the pruning is exact only if a box's bound is <= the distance computed for each
+    # of its points, rounding included
+    rng = np.random.default_rng(seed)
+    pts = (rng.normal(size=(64 * 32, 3)) * scale).astype(np.float32)
+    q = (rng.normal(size=(50, 3)) * scale * rng.uniform(0, 2, (50, 1))).astype(np.float32)
+    bound, d, orig = _bound_and_dists(pts, q)
+    w = d.shape[1]
+    q5 = np.asarray(_sorted_first_x(pts))
+    assert np.all(bound[:, :w, None] <= d)
+    # the sort is a permutation of the cloud
+    np.testing.assert_array_equal(np.sort(orig.ravel()), np.arange(64 * 32))
+    # queries on box faces: equality cases
+    bound, d, _ = _bound_and_dists(pts, np.repeat(q5[:, None], 3, axis=1))
+    assert np.all(bound[:, :w, None] <= d)
+
+
+@jax.jit
+def _bound_and_dists_jit(pts, q):
+    coords, valid, w = G._pad_points(pts, None, 1)
+    c = G._sort_cloud(coords, valid, w)
+    blk = jnp.broadcast_to(jnp.arange(w), (q.shape[0], w))
+    return G._box_bound(c, q), G._block_sq_dist(c, blk, q)[0].reshape(q.shape[0], w, 32), c.orig[:w]
+
+
+def _bound_and_dists(pts, q):
+    return tuple(np.asarray(x) for x in _bound_and_dists_jit(jnp.asarray(pts), jnp.asarray(q)))
+
+
+@jax.jit
+def _sorted_first_x(pts):
+    coords, valid, w = G._pad_points(pts, None, 1)
+    c = G._sort_cloud(coords, valid, w)
+    return jnp.concatenate([c.lo[0][:25], c.hi[0][:25]])

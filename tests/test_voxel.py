@@ -332,6 +332,30 @@ def test_downsample_capacity_and_upsample_missing_parent():
     assert (np.asarray(children)[:50] < 1500).any(1).all()
 
 
+def test_downsample_any_order_and_empty():
+    # downsample takes fine slots in any order (on the CPU its key sort is the
+    # unstable one: equal keys are indistinguishable, so the result is the same)
+    rng = np.random.default_rng(12)
+    fine = _jvox(scene(rng, 3000), 0.005, 3000)
+    nf = int(fine.count)
+    perm = rng.permutation(3000)
+    pc, pv = np.asarray(fine.coords)[perm], np.asarray(fine.valid)[perm]
+    coarse, children = _jdown(pc, pv, 2, None)
+    ref, ref_children = _jdown(fine.coords, fine.valid, 2, None)
+    for name in ("coords", "valid", "count", "overflow", "num_points"):
+        np.testing.assert_array_equal(np.asarray(getattr(coarse, name)), np.asarray(getattr(ref, name)), err_msg=name)
+    np.testing.assert_allclose(np.asarray(coarse.mean), np.asarray(ref.mean), atol=1e-4)
+    np.testing.assert_array_equal(np.asarray(coarse.point_to_voxel), np.asarray(ref.point_to_voxel)[perm])
+    inv = np.argsort(perm)  # slot of fine voxel j of the sorted set in the permuted one
+    rc = np.asarray(ref_children)
+    np.testing.assert_array_equal(np.asarray(children), np.where(rc < 3000, inv[np.minimum(rc, 2999)], 3000))
+    assert int(coarse.num_points.sum()) == nf
+    # an empty fine set: no coarse voxel, sentinel children
+    e, ech = V.downsample(np.zeros((0, 3), np.int32), np.zeros(0, bool), 2, 4)
+    assert int(e.count) == 0 and not np.asarray(e.valid).any() and e.point_to_voxel.shape == (0,)
+    np.testing.assert_array_equal(np.asarray(ech), np.zeros((4, 8), np.int32))
+
+
 def test_sparse_conv_equals_dense_conv():
     # The maps implement a dense 3-D correlation restricted to occupied voxels.
     rng = np.random.default_rng(10)
