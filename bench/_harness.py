@@ -89,3 +89,21 @@ def print_table(results: Sequence[Result], title: str = "") -> None:
 
 def max_abs_diff(a: Any, b: Any) -> float:
     return float(np.max(np.abs(np.asarray(a, np.float64) - np.asarray(b, np.float64))))
+
+
+def tabletop_clouds(b: int, n: int, seed: int = 0) -> np.ndarray:
+    """(b, n, 3) float32 table-top-like clouds, camera frame, metres: surface
+    samples of 4 spheres (2-6 cm) over a noisy table slab at z ~ 0.7 m."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(b):
+        k = rng.integers(0, 5, n)
+        d = rng.normal(size=(n, 3))
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        c = rng.uniform([-0.15, -0.1, 0.55], [0.15, 0.1, 0.65], (5, 3))[k]
+        r = rng.uniform(0.02, 0.06, 5)[k][:, None]
+        p = c + r * d
+        slab = k == 0
+        p[slab] = np.c_[rng.uniform(-0.25, 0.25, (slab.sum(), 2)), 0.7 + 0.002 * rng.normal(size=slab.sum())]
+        out.append(p)
+    return np.stack(out).astype(np.float32)

@@ -30,7 +30,7 @@ import os
 import jax
 import numpy as np
 
-from _harness import Case
+from _harness import Case, tabletop_clouds
 from jaxgrasp.kernels.sampling import farthest_point_sample
 
 try:
@@ -44,21 +44,7 @@ except Exception:
     cKDTree = None
 
 
-def _clouds(b, n, seed=0):
-    """Table-top-like clouds: a slab with a few spherical objects, camera frame, m."""
-    rng = np.random.default_rng(seed)
-    out = []
-    for _ in range(b):
-        k = rng.integers(0, 5, n)
-        d = rng.normal(size=(n, 3))
-        d /= np.linalg.norm(d, axis=1, keepdims=True)
-        c = rng.uniform([-0.15, -0.1, 0.55], [0.15, 0.1, 0.65], (5, 3))[k]
-        r = rng.uniform(0.02, 0.06, 5)[k][:, None]
-        p = c + r * d
-        slab = k == 0
-        p[slab] = np.c_[rng.uniform(-0.25, 0.25, (slab.sum(), 2)), 0.7 + 0.002 * rng.normal(size=slab.sum())]
-        out.append(p)
-    return np.stack(out).astype(np.float32)
+_clouds = tabletop_clouds
 
 
 def np_fps(points: np.ndarray, m: int) -> np.ndarray:

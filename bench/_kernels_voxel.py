@@ -28,7 +28,7 @@ from __future__ import annotations
 import jax
 import numpy as np
 
-from _harness import Case, max_abs_diff
+from _harness import Case, max_abs_diff, tabletop_clouds
 from jaxgrasp.kernels import voxel as V
 
 try:
@@ -40,21 +40,7 @@ VOXEL = 0.005
 _MEAN_ATOL = 1e-6
 
 
-def _clouds(b, n, seed=0):
-    """Table-top-like clouds (surface samples, several points a voxel), camera frame, m."""
-    rng = np.random.default_rng(seed)
-    out = []
-    for _ in range(b):
-        k = rng.integers(0, 5, n)
-        d = rng.normal(size=(n, 3))
-        d /= np.linalg.norm(d, axis=1, keepdims=True)
-        c = rng.uniform([-0.15, -0.1, 0.55], [0.15, 0.1, 0.65], (5, 3))[k]
-        r = rng.uniform(0.02, 0.06, 5)[k][:, None]
-        p = c + r * d
-        slab = k == 0
-        p[slab] = np.c_[rng.uniform(-0.25, 0.25, (slab.sum(), 2)), 0.7 + 0.002 * rng.normal(size=slab.sum())]
-        out.append(p)
-    return np.stack(out).astype(np.float32)
+_clouds = tabletop_clouds
 
 
 # ----------------------------------------------------------------- numpy baselines

@@ -89,26 +89,7 @@ def farthest_point_sample(
     """
     if backend not in ("jnp", "pallas"):
         raise ValueError(f"backend in {_WHERE}: expected 'jnp' or 'pallas', got {backend!r}")
-    if not isinstance(num_samples, (int, np.integer)) or isinstance(num_samples, bool) or num_samples < 1:
-        raise ValueError(f"num_samples in {_WHERE}: expected a static Python int >= 1, got {num_samples!r}")
-    num_samples = int(num_samples)
-    _checks.check_float("points", points, _WHERE)
-    _checks.check_trailing_shape("points", points, (3,), _WHERE)
-    if np.ndim(points) < 2:
-        raise ValueError(f"points in {_WHERE}: expected shape (..., N, 3), got {_checks.shape_str(np.shape(points))}")
-    points = jnp.asarray(points, jnp.float32)
-    if mask is None:
-        mask = jnp.ones(points.shape[:-1], bool)
-    else:
-        if tuple(np.shape(mask)) != tuple(points.shape[:-1]):
-            raise ValueError(
-                f"mask in {_WHERE}: expected shape {_checks.shape_str(points.shape[:-1])} (points.shape[:-1]), "
-                f"got {_checks.shape_str(np.shape(mask))}"
-            )
-        mdt = mask.dtype if hasattr(mask, "dtype") else np.asarray(mask).dtype
-        if mdt != np.bool_:
-            raise TypeError(f"mask in {_WHERE}: expected a bool array, got dtype {mdt}")
-        mask = jnp.asarray(mask)
+    points, mask, num_samples, _ = check_fps_inputs(points, num_samples, mask)
     if backend == "pallas":
         from . import sampling_pallas  # imported on use: keeps jax.experimental.pallas out of plain imports
 
@@ -262,3 +243,30 @@ def _loop_cpu(clean, min_d, first, idx, m):
 
     min_d, _, idx = jax.lax.fori_loop(1, m, body, (min_d, first, idx))
     return idx, min_d.reshape(-1)[:n]
+
+
+def check_fps_inputs(points, num_samples, mask):
+    """Shared argument checks of the FPS front ends (jnp and Pallas).
+
+    Returns (points float32 (..., N, 3), mask bool (..., N), num_samples int, leading dims).
+    """
+    if not isinstance(num_samples, (int, np.integer)) or isinstance(num_samples, bool) or num_samples < 1:
+        raise ValueError(f"num_samples in {_WHERE}: expected a static Python int >= 1, got {num_samples!r}")
+    _checks.check_float("points", points, _WHERE)
+    _checks.check_trailing_shape("points", points, (3,), _WHERE)
+    if np.ndim(points) < 2:
+        raise ValueError(f"points in {_WHERE}: expected shape (..., N, 3), got {_checks.shape_str(np.shape(points))}")
+    points = jnp.asarray(points, jnp.float32)
+    if mask is None:
+        mask = jnp.ones(points.shape[:-1], bool)
+    else:
+        if tuple(np.shape(mask)) != tuple(points.shape[:-1]):
+            raise ValueError(
+                f"mask in {_WHERE}: expected shape {_checks.shape_str(points.shape[:-1])} (points.shape[:-1]), "
+                f"got {_checks.shape_str(np.shape(mask))}"
+            )
+        mdt = mask.dtype if hasattr(mask, "dtype") else np.asarray(mask).dtype
+        if mdt != np.bool_:
+            raise TypeError(f"mask in {_WHERE}: expected a bool array, got dtype {mdt}")
+        mask = jnp.asarray(mask)
+    return points, mask, int(num_samples), tuple(points.shape[:-2])

@@ -81,6 +81,8 @@ from jax.experimental import pallas as pl
 
 from jaxgrasp import _checks
 
+from .sampling import check_fps_inputs as _check_inputs  # one set of checks for both front ends
+
 try:  # the Triton-specific Pallas API (compiler params, inline asm)
     from jax.experimental.pallas import triton as _pltriton
 except ImportError:  # pragma: no cover - jaxlib without GPU Pallas
@@ -231,29 +233,6 @@ def farthest_point_sample_pallas(
     b = int(np.prod(lead)) if lead else 1
     idx, count, _ = _fps_pallas(points.reshape(b, n, 3), mask.reshape(b, n), m, lay)
     return idx.reshape(lead + (m,)), count.reshape(lead)
-
-
-def _check_inputs(points, num_samples, mask):
-    if not isinstance(num_samples, (int, np.integer)) or isinstance(num_samples, bool) or num_samples < 1:
-        raise ValueError(f"num_samples in {_WHERE}: expected a static Python int >= 1, got {num_samples!r}")
-    _checks.check_float("points", points, _WHERE)
-    _checks.check_trailing_shape("points", points, (3,), _WHERE)
-    if np.ndim(points) < 2:
-        raise ValueError(f"points in {_WHERE}: expected shape (..., N, 3), got {_checks.shape_str(np.shape(points))}")
-    points = jnp.asarray(points, jnp.float32)
-    if mask is None:
-        mask = jnp.ones(points.shape[:-1], bool)
-    else:
-        if tuple(np.shape(mask)) != tuple(points.shape[:-1]):
-            raise ValueError(
-                f"mask in {_WHERE}: expected shape {_checks.shape_str(points.shape[:-1])} (points.shape[:-1]), "
-                f"got {_checks.shape_str(np.shape(mask))}"
-            )
-        mdt = mask.dtype if hasattr(mask, "dtype") else np.asarray(mask).dtype
-        if mdt != np.bool_:
-            raise TypeError(f"mask in {_WHERE}: expected a bool array, got dtype {mdt}")
-        mask = jnp.asarray(mask)
-    return points, mask, int(num_samples), tuple(points.shape[:-2])
 
 
 @functools.partial(jax.jit, static_argnums=(2, 3))

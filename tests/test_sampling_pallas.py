@@ -17,46 +17,9 @@ from hypothesis import strategies as st
 from jaxgrasp.kernels import sampling_pallas
 from jaxgrasp.kernels.sampling import farthest_point_sample
 from jaxgrasp.kernels.sampling_pallas import farthest_point_sample_pallas
+from test_sampling import fps_reference  # the one numpy reference (tests/ is on sys.path under pytest)
 
 # Every comparison is exact: indices and counts equal, distances bit for bit.
-
-
-def fps_reference(points, m, mask=None):
-    """Plain numpy FPS, float32, ((dx*dx + dy*dy) + dz*dz), np.argmax ties.
-
-    Returns (indices (m,), count, min_d (N,)): min_d is the running min
-    squared distance to picks 0..m-2, -1 at those picks and at invalid
-    points (all -1 when count < m), as in tests/test_sampling.py.
-    """
-    p = np.asarray(points, np.float32)
-    n = len(p)
-    valid = np.ones(n, bool) if mask is None else np.asarray(mask, bool).copy()
-    if n:
-        valid &= np.isfinite(p).all(axis=1)
-    nv = int(valid.sum())
-    count = min(m, nv)
-    idx = np.zeros(m, np.int32)
-    if nv == 0:
-        return idx, 0, np.full(n, -1, np.float32)
-    picked = np.zeros(n, bool)
-    first = int(np.argmax(valid))
-    idx[0] = first
-    picked[first] = True
-    mind = np.full(n, np.inf, np.float32)
-    last = first
-    for i in range(1, count):
-        d = p - p[last]
-        dd = (d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]) + d[:, 2] * d[:, 2]
-        mind = np.minimum(mind, dd)
-        cand = np.where(valid & ~picked, mind, np.float32(-1))
-        last = int(np.argmax(cand))
-        idx[i] = last
-        picked[last] = True
-    idx[count:] = first
-    mind = mind.copy()
-    mind[~valid] = -1
-    mind[idx[: count - 1 if count == m else count]] = -1
-    return idx, count, mind
 
 
 def _cloud(rng, n, kind="normal"):
