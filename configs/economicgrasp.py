@@ -42,6 +42,13 @@ def get_config(variant: str = "") -> ml_collections.ConfigDict:
 
     c.model = ml_collections.ConfigDict()
     c.model.name = "economicgrasp"  # jaxgrasp.train.MODELS key
+    c.model.backbone = "minkunet"  # or "pointnet2" (below)
+    c.model.pointnet2 = ml_collections.ConfigDict()  # graspnet-baseline's Pointnet2Backbone (+ FP to every point)
+    c.model.pointnet2.num_centres = (2048, 1024, 512, 256)
+    c.model.pointnet2.radii = (0.04, 0.1, 0.2, 0.3)
+    c.model.pointnet2.samples = (64, 32, 16, 16)
+    c.model.pointnet2.sa_mlps = ((64, 64, 128), (128, 128, 256), (128, 128, 256), (128, 128, 256))
+    c.model.pointnet2.fp_mlps = ((256, 256), (256, 256), (256, 256), (256, 256))
     c.model.voxel_size = 0.005
     c.model.init_dim = 32
     c.model.planes = (32, 64, 128, 256, 192, 192, 192, 192)
@@ -55,6 +62,8 @@ def get_config(variant: str = "") -> ml_collections.ConfigDict:
     c.train = ml_collections.ConfigDict()
     c.train.batch_size = 4
     c.train.num_steps = 20000
+    c.train.optimizer = "adam"  # or "sgd" (with momentum)
+    c.train.momentum = 0.9  # sgd only
     c.train.learning_rate = 1e-3
     c.train.lr_final_fraction = 0.0  # cosine decay to lr x this at num_steps
     c.train.checkpoint_every = 500
@@ -62,6 +71,24 @@ def get_config(variant: str = "") -> ml_collections.ConfigDict:
     c.train.log_every = 10
     c.train.progress = True  # tqdm bar
     c.train.xla_opt_level = -1  # -1 = XLA default; 0 = ~3x faster compile, ~25% slower steps (CPU)
+    c.train.num_devices = 0  # data parallel over this many local devices (0 = all); batch_size % it == 0
+
+    c.detect = ml_collections.ConfigDict()  # jaxgrasp.detect (and the evaluation's dumps)
+    c.detect.top_k = 0  # grasps kept a frame after collision filter + NMS (0 = num_seeds)
+    c.detect.collision = True  # gripper_collision against the frame's input points
+    c.detect.approach_dist = 0.05  # m, the approach box behind the palm (EconomicGrasp's test)
+    c.detect.max_collision_points = 0  # a grasp collides when more input points than this are inside
+    c.detect.seed = 0  # the input-point draw per frame
+    c.detect.batch_size = 1  # frames a call
+
+    c.eval = ml_collections.ConfigDict()  # after training (and every `every` steps) on the root's test scenes
+    c.eval.enabled = True
+    c.eval.every = 0  # steps between evaluations; 0 = only at the end
+    c.eval.camera = "realsense"
+    c.eval.split = "all"  # seen / similar / novel / all (the test scenes present in the root)
+    c.eval.ann_stride = 16  # every 16th frame of a scene (16 of 256)
+    c.eval.anns = ()  # explicit frame ids instead of the stride
+    c.eval.scorer = "mesh"  # jaxgrasp.evaluate --score: exact-mesh force closure, or "sdf" (the reference's)
 
     if variant == "small":
         c.data.num_points = 2048
@@ -72,6 +99,11 @@ def get_config(variant: str = "") -> ml_collections.ConfigDict:
         c.model.planes = (8, 16, 16, 16, 16, 16, 16, 16)
         c.model.feature_dim = 32
         c.model.num_seeds = 64
+        c.model.pointnet2.num_centres = (256, 64)
+        c.model.pointnet2.radii = (0.04, 0.1)
+        c.model.pointnet2.samples = (16, 16)
+        c.model.pointnet2.sa_mlps = ((16, 32), (32, 32))
+        c.model.pointnet2.fp_mlps = ((32,), (32,))
         c.train.batch_size = 2
         c.train.num_steps = 40
         c.train.checkpoint_every = 20

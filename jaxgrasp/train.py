@@ -87,9 +87,12 @@ DEFAULT_CONFIG = str(REPO / "configs" / "economicgrasp.py")
 METRICS_NAME = "metrics.jsonl"
 CHECKPOINT_DIR = "checkpoints"
 _RESUME_MAY_CHANGE = ("train.num_steps", "train.checkpoint_every", "train.keep_checkpoints", "train.log_every",
-                      "train.progress", "data.workers", "data.prefetch")
-"""Config fields a resumed run may change (bookkeeping, not what the run computes per step).
-``train.num_steps`` changes the cosine schedule's length from the resumed step on."""
+                      "train.progress", "train.num_devices", "data.workers", "data.prefetch", "eval.*", "detect.*")
+"""Config fields a resumed run may change (bookkeeping, not what the run computes per step;
+``section.*`` = every field of the section). ``train.num_steps`` changes the cosine schedule's
+length from the resumed step on; ``train.num_devices`` only the sharding of the same step."""
+EVAL_DIR = "eval"
+EVAL_LOG = "eval.jsonl"
 
 
 class NonFiniteLossError(FloatingPointError):
@@ -102,21 +105,32 @@ class NonFiniteLossError(FloatingPointError):
 
 
 class EconomicGrasp(nnx.Module):
-    """MinkUNet14D backbone + EconomicHeads (``jaxgrasp.models``).
+    """Backbone (``model.backbone``: "minkunet" = MinkUNet14D, EconomicGrasp's; or
+    "pointnet2" = graspnet-baseline's PointNet++ with two more FP layers) + EconomicHeads.
 
     Args:
-      cfg: the ``model`` config (voxel_size, init_dim, planes, feature_dim,
-        capacity (0 = the number of points), num_seeds, num_views,
-        graspness_threshold, dropout).
+      cfg: the ``model`` config (backbone; voxel_size, init_dim, planes, capacity
+        (0 = the number of points) for minkunet; the ``pointnet2`` section for
+        pointnet2; feature_dim, num_seeds, num_views, graspness_threshold, dropout).
       rngs: nnx.Rngs with ``params`` and ``dropout`` streams.
     """
 
     def __init__(self, cfg: ml_collections.ConfigDict, *, rngs: nnx.Rngs):
-        from jaxgrasp.models import EconomicHeads, MinkUNet14D
+        from jaxgrasp.models import EconomicHeads, MinkUNet14D, PointNet2Backbone
 
-        self.backbone = MinkUNet14D(3, int(cfg.feature_dim), voxel_size=float(cfg.voxel_size),
-                                    capacities=int(cfg.capacity) or None, planes=tuple(cfg.planes),
-                                    init_dim=int(cfg.init_dim), rngs=rngs)
+        kind = cfg.get("backbone", "minkunet")
+        if kind == "minkunet":
+            self.backbone = MinkUNet14D(3, int(cfg.feature_dim), voxel_size=float(cfg.voxel_size),
+                                        capacities=int(cfg.capacity) or None, planes=tuple(cfg.planes),
+                                        init_dim=int(cfg.init_dim), rngs=rngs)
+        elif kind == "pointnet2":
+            pn = cfg.pointnet2
+            self.backbone = PointNet2Backbone(0, int(cfg.feature_dim), num_centres=tuple(pn.num_centres),
+                                              radii=tuple(pn.radii), samples=tuple(pn.samples),
+                                              sa_mlps=tuple(map(tuple, pn.sa_mlps)),
+                                              fp_mlps=tuple(map(tuple, pn.fp_mlps)), rngs=rngs)
+        else:
+            raise ValueError(f"model.backbone: expected 'minkunet' or 'pointnet2', got {kind!r}")
         self.heads = EconomicHeads(int(cfg.feature_dim), num_seeds=int(cfg.num_seeds), num_views=int(cfg.num_views),
                                    graspness_threshold=float(cfg.graspness_threshold), dropout=float(cfg.dropout),
                                    rngs=rngs)
@@ -146,6 +160,14 @@ class EconomicGrasp(nnx.Module):
                   "supervised": jnp.mean(jnp.sum(out["assigned"]["valid"], axis=-1).astype(jnp.float32))}
         return total, terms, extras
 
+    def predict(self, points: jax.Array, point_mask: jax.Array):
+        """Inference (call ``eval()`` first): points (B, N, 3) float32 camera frame m, point_mask
+        (B, N) bool -> ``Grasps`` (B, num_seeds) decoded (``economic.decode``; argmax views), valid
+        where a seed was found; no collision filter or NMS (``jaxgrasp.detect`` does those)."""
+        from jaxgrasp.models import economic
+
+        return economic.decode(self(points, point_mask))
+
 
 def build_economicgrasp(config: ml_collections.ConfigDict, rngs: nnx.Rngs) -> EconomicGrasp:
     """``MODELS["economicgrasp"]``: the model of ``config.model``."""
@@ -155,7 +177,8 @@ def build_economicgrasp(config: ml_collections.ConfigDict, rngs: nnx.Rngs) -> Ec
 MODELS: dict[str, Callable[[ml_collections.ConfigDict, nnx.Rngs], nnx.Module]] = {
     "economicgrasp": build_economicgrasp,
 }
-"""name -> build(config, rngs) -> nnx.Module with ``loss(batch, key) -> (total, terms, extras)``."""
+"""name -> build(config, rngs) -> nnx.Module with ``loss(batch, key) -> (total, terms, extras)``
+(training) and ``predict(points, point_mask) -> Grasps (B, M)`` (inference, ``jaxgrasp.detect``)."""
 
 
 def build_model(config: ml_collections.ConfigDict) -> nnx.Module:
@@ -343,21 +366,50 @@ class TrainData:
 
 
 def make_optimizer(train: ml_collections.ConfigDict) -> tuple[optax.GradientTransformation, optax.Schedule]:
-    """Adam with cosine decay from ``learning_rate`` to ``learning_rate * lr_final_fraction``
-    over ``num_steps``. Returns (transformation, schedule)."""
+    """``train.optimizer`` ("adam", EconomicGrasp's; or "sgd" with ``train.momentum``) with
+    cosine decay from ``learning_rate`` to ``learning_rate * lr_final_fraction`` over
+    ``num_steps``. Returns (transformation, schedule)."""
     lr = float(train.learning_rate)
     if not (lr > 0 and math.isfinite(lr)):
         raise ValueError(f"train.learning_rate: expected a finite float > 0, got {train.learning_rate!r}")
     sched = optax.cosine_decay_schedule(lr, max(1, int(train.num_steps)), alpha=float(train.lr_final_fraction))
-    return optax.adam(sched), sched
+    name = train.get("optimizer", "adam")
+    if name == "adam":
+        return optax.adam(sched), sched
+    if name == "sgd":
+        return optax.sgd(sched, momentum=float(train.get("momentum", 0.9))), sched
+    raise ValueError(f"train.optimizer: expected 'adam' or 'sgd', got {name!r}")
+
+
+def make_mesh(num_devices: int = 0) -> jax.sharding.Mesh:
+    """A 1-D device mesh ``("batch",)`` over the first ``num_devices`` local devices (0 = all)."""
+    devs = jax.local_devices()
+    n = len(devs) if int(num_devices) == 0 else int(num_devices)
+    if not 1 <= n <= len(devs):
+        raise ValueError(f"train.num_devices: expected 0 (all) or 1..{len(devs)} local devices, got {num_devices}")
+    return jax.sharding.Mesh(np.asarray(devs[:n]), ("batch",))
+
+
+def shardings(mesh: jax.sharding.Mesh) -> tuple[jax.sharding.NamedSharding, jax.sharding.NamedSharding]:
+    """(replicated, batch-split) shardings of ``mesh``: state, keys and metrics are
+    replicated; every batch array is split along its leading (batch) axis."""
+    P = jax.sharding.PartitionSpec  # noqa: N806
+    return jax.sharding.NamedSharding(mesh, P()), jax.sharding.NamedSharding(mesh, P("batch"))
 
 
 def make_train_step(graphdef: nnx.GraphDef, schedule: optax.Schedule | None = None, *,
-                    xla_opt_level: int = -1):
+                    xla_opt_level: int = -1, mesh: jax.sharding.Mesh | None = None):
     """The jitted step ``(state, batch, rng) -> (state, metrics)``, state donated.
 
     xla_opt_level: -1 = XLA's default; 0 compiles the step ~3x faster on a CPU
     and runs it ~25% slower (the small variant's choice for minute-long runs).
+    mesh: data parallelism (``make_mesh``): the state is replicated over the
+    mesh's devices and the batch split along its leading axis (B must be a
+    multiple of the device count); XLA partitions the one step function
+    (per-sample work stays local; the losses' batch means and the BatchNorm
+    statistics, which pool the whole batch, become cross-device reductions), so
+    the step computes the same function on 1 or n devices. None = no shardings
+    given (whatever device the inputs are on).
 
     state: ``nnx.split((model, optimizer))``'s state; batch: dict of (B, ...)
     arrays (``TrainData``); rng: this step's PRNG key (split for the view draw
@@ -382,20 +434,26 @@ def make_train_step(graphdef: nnx.GraphDef, schedule: optax.Schedule | None = No
         return nnx.state((model, opt)), metrics
 
     opts = {} if int(xla_opt_level) < 0 else {"xla_backend_optimization_level": int(xla_opt_level)}
-    return jax.jit(_step, donate_argnums=0, compiler_options=opts or None)
+    if mesh is None:
+        return jax.jit(_step, donate_argnums=0, compiler_options=opts or None)
+    repl, split = shardings(mesh)
+    return jax.jit(_step, donate_argnums=0, compiler_options=opts or None, in_shardings=(repl, split, repl),
+                   out_shardings=(repl, repl))
 
 
 _STEP_CACHE: dict[str, tuple[nnx.GraphDef, Callable]] = {}
 
 
-def init_train_state(config: ml_collections.ConfigDict) -> tuple[nnx.GraphDef, nnx.State, Callable]:
+def init_train_state(config: ml_collections.ConfigDict, mesh: jax.sharding.Mesh | None = None
+                     ) -> tuple[nnx.GraphDef, nnx.State, Callable]:
     """Fresh (graphdef, state, step) of ``config``: the registered model (training
-    mode) and its ``nnx.Optimizer`` split, and the jitted ``make_train_step``.
+    mode) and its ``nnx.Optimizer`` split, and the jitted ``make_train_step``
+    (sharded over ``mesh`` when given; the state is then placed replicated on it).
 
-    The step is cached in the process by the model config and the optimizer
-    fields (learning_rate, num_steps, lr_final_fraction, xla_opt_level): a second run with the
-    same ones reuses the compiled step (states of equal configs have the same
-    structure).
+    The step is cached in the process by the model config, the optimizer
+    fields (learning_rate, num_steps, lr_final_fraction, xla_opt_level) and the
+    mesh's devices: a second run with the same ones reuses the compiled step
+    (states of equal configs have the same structure).
     """
     model = build_model(config)
     model.train()
@@ -404,11 +462,16 @@ def init_train_state(config: ml_collections.ConfigDict) -> tuple[nnx.GraphDef, n
     graphdef, state = nnx.split((model, opt))
     tc = config.train
     key = json.dumps({"model": config.model.to_dict(), "lr": float(tc.learning_rate), "steps": int(tc.num_steps),
-                      "alpha": float(tc.lr_final_fraction), "xla": int(tc.xla_opt_level)},
+                      "opt": [tc.get("optimizer", "adam"), float(tc.get("momentum", 0.9))],
+                      "alpha": float(tc.lr_final_fraction), "xla": int(tc.xla_opt_level),
+                      "mesh": None if mesh is None else [d.id for d in mesh.devices.flat]},
                      sort_keys=True, default=list)
     if key not in _STEP_CACHE:
-        _STEP_CACHE[key] = (graphdef, make_train_step(graphdef, schedule, xla_opt_level=int(tc.xla_opt_level)))
+        _STEP_CACHE[key] = (graphdef, make_train_step(graphdef, schedule, xla_opt_level=int(tc.xla_opt_level),
+                                                      mesh=mesh))
     graphdef, step = _STEP_CACHE[key]
+    if mesh is not None:
+        state = jax.device_put(state, shardings(mesh)[0])
     return graphdef, state, step
 
 
@@ -461,11 +524,120 @@ def _check_resume_config(cfg: ml_collections.ConfigDict, path: pathlib.Path) -> 
         return out
 
     fo, fn = flat(old), flat(new)
-    diff = sorted(k for k in set(fo) | set(fn) if fo.get(k) != fn.get(k) and k not in _RESUME_MAY_CHANGE)
+    def may_change(k):
+        return k in _RESUME_MAY_CHANGE or any(m.endswith(".*") and k.startswith(m[:-1]) for m in _RESUME_MAY_CHANGE)
+
+    diff = sorted(k for k in set(fo) | set(fn) if fo.get(k) != fn.get(k) and not may_change(k))
     if diff:
         raise ValueError(f"train: {path} holds a different config (fields {diff}: "
                          + ", ".join(f"{k} {fo.get(k)!r} -> {fn.get(k)!r}" for k in diff[:5])
                          + "); use a new --workdir, or only change " + ", ".join(_RESUME_MAY_CHANGE))
+
+
+def load_model(config: ml_collections.ConfigDict, workdir: str | os.PathLike, step: int | None = None
+               ) -> tuple[nnx.Module, int]:
+    """The model of ``config`` with the parameters of ``workdir``'s checkpoint ``step``
+    (None = the latest). Returns (model, step). Raises FileNotFoundError when the
+    workdir has no checkpoint (or not that step)."""
+    path = (pathlib.Path(workdir) / CHECKPOINT_DIR).resolve()
+    if not path.is_dir():
+        raise FileNotFoundError(f"train: no checkpoints at {path}")
+    manager = ocp.CheckpointManager(path, options=ocp.CheckpointManagerOptions(create=False))
+    try:
+        steps = sorted(manager.all_steps())
+        if not steps:
+            raise FileNotFoundError(f"train: no checkpoint in {path}")
+        if step is None:
+            step = steps[-1]
+        elif int(step) not in steps:
+            raise FileNotFoundError(f"train: no checkpoint of step {step} in {path} (steps: {steps})")
+        graphdef, state, _ = init_train_state(config)
+        state = _restore(manager, int(step), state)
+    finally:
+        manager.close()
+    model, _ = nnx.merge(graphdef, state)
+    return model, int(step)
+
+
+# --------------------------------------------------------------------------
+# evaluation
+# --------------------------------------------------------------------------
+
+
+def _eval_cfg(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+    e = ml_collections.ConfigDict({"enabled": True, "every": 0, "camera": "realsense", "split": "all",
+                                   "ann_stride": 16, "anns": (), "scorer": "mesh"})
+    if "eval" in config:
+        for k, v in config.eval.items():
+            e[k] = v
+    return e
+
+
+class _Evaluator:
+    """Periodic / final evaluation of the training model on the root's test scenes.
+
+    ``__call__(graphdef, state, step)``: the (model, optimizer) state of the
+    trainer -> the model in eval mode (``jaxgrasp.detect.Detector``, built once,
+    its parameters replaced at each call so the inference compiles once) ->
+    dump of the ``eval.split`` test scenes' frames (every ``eval.ann_stride``-th
+    frame of camera ``eval.camera``, or ``eval.anns``) into
+    ``workdir/eval/step_%06d/dump`` -> ``jaxgrasp.evaluate.evaluate`` (scorer
+    ``eval.scorer``) -> ``ap.json`` beside it, a line in ``workdir/eval.jsonl``,
+    and the AP table (AP, AP_0.8, AP_0.4 per split, x100) printed. A root
+    without test scenes gives None (said once).
+    """
+
+    def __init__(self, config, root, workdir: pathlib.Path, quiet: bool):
+        from jaxgrasp.data import graspnet as G
+        from jaxgrasp.evaluate import scenes_for
+
+        self.config, self.ec, self.workdir, self.quiet = config, _eval_cfg(config), workdir, quiet
+        self.root = G.GraspNetRoot(root)
+        try:
+            self.groups = scenes_for(self.root, self.ec.split)
+        except ValueError as e:
+            self.groups = None
+            print(f"train: evaluation skipped: {e}", flush=True)
+            return
+        cam = self.ec.camera
+        first = next(s for ids in self.groups.values() for s in ids)
+        if self.ec.anns:
+            self.anns = [int(a) for a in self.ec.anns]
+        else:
+            stride = int(self.ec.ann_stride)
+            if stride < 1:
+                raise ValueError(f"eval.ann_stride: expected an int >= 1, got {stride}")
+            self.anns = list(self.root.ann_ids(first, cam))[::stride]
+        self.frames = [(s, a) for ids in self.groups.values() for s in ids for a in self.anns]
+        self.detector = None
+
+    def __call__(self, graphdef, state, step: int) -> dict[str, Any] | None:
+        if self.groups is None:
+            return None
+        from jaxgrasp import detect as D
+        from jaxgrasp.evaluate import evaluate, format_table
+
+        model, _ = nnx.merge(graphdef, state)
+        model.eval()
+        if self.detector is None:
+            self.detector = D.Detector(self.config, model)
+        else:
+            self.detector.state = nnx.state(model)
+        out = self.workdir / EVAL_DIR / f"step_{int(step):06d}"
+        t0 = time.perf_counter()
+        det = self.detector.dump_root(self.root, out / "dump", self.frames, self.ec.camera, quiet=self.quiet)
+        res = evaluate(str(self.root.root), str(out / "dump"), self.ec.camera, self.ec.split, anns=self.anns,
+                       quiet=self.quiet, scorer=self.ec.scorer)
+        res["step"] = int(step)
+        res["detect"] = det
+        res["total_seconds"] = time.perf_counter() - t0
+        (out / "ap.json").write_text(json.dumps(res, indent=2) + "\n")
+        with open(self.workdir / EVAL_LOG, "a") as f:
+            f.write(json.dumps({"step": int(step), "splits": res["splits"], "frames": len(self.frames),
+                                "seconds": res["total_seconds"]}) + "\n")
+        print(f"\nevaluation at step {step} ({len(self.frames)} frames of {self.ec.camera}, scorer "
+              f"{self.ec.scorer}, {res['total_seconds']:.1f} s; {out / 'ap.json'}):\n" + format_table(res), flush=True)
+        return res
 
 
 # --------------------------------------------------------------------------
@@ -492,10 +664,17 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     config_lib.save_config(config, workdir)
     progress = bool(tc.progress)
 
+    mesh = make_mesh(int(tc.get("num_devices", 0)))
+    n_dev = mesh.devices.size
+    if int(tc.batch_size) % n_dev:
+        raise ValueError(f"train.batch_size {tc.batch_size} is not a multiple of the {n_dev} devices of the mesh "
+                         "(set train.num_devices, or a batch size divisible by it)")
+    repl, split = shardings(mesh)
+
     root = config.data.root or default_data_root(config.data.synth_variant, quiet=not progress)
     data = TrainData(root, config.data, tc.batch_size, config.seed)
 
-    graphdef, state, step_fn = init_train_state(config)
+    graphdef, state, step_fn = init_train_state(config, mesh)
 
     manager = ocp.CheckpointManager(
         (workdir / CHECKPOINT_DIR).resolve(),
@@ -503,12 +682,19 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     start = manager.latest_step() or 0
     resumed = None
     if start:
-        state = _restore(manager, start, state)
+        state = jax.device_put(_restore(manager, start, state), repl)
         resumed = start
     metrics_path = workdir / METRICS_NAME
     if metrics_path.is_file():  # drop lines a resumed run will redo
         keep = [ln for ln in metrics_path.read_text().splitlines() if ln.strip() and json.loads(ln)["step"] <= start]
         metrics_path.write_text("".join(ln + "\n" for ln in keep))
+
+    ec = _eval_cfg(config)
+    evaluator = _Evaluator(config, root, workdir, quiet=not progress) if ec.enabled else None
+    every = int(ec.every)
+    if every < 0:
+        raise ValueError(f"eval.every: expected steps >= 0 (0 = only at the end), got {every}")
+    evals: list = []
 
     base_key = jax.random.key(int(config.seed) + 1)
     num_steps = int(tc.num_steps)
@@ -549,7 +735,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
 
     try:
         for s in range(start, num_steps):
-            batch = jax.device_put(next(it))
+            batch = jax.device_put(next(it), split)
             t0 = time.perf_counter()
             state, m = step_fn(state, batch, jax.random.fold_in(base_key, s))
             if first_step_s is None:
@@ -564,8 +750,22 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
                 flush(pending)
                 pending = None
                 manager.save(s + 1, args=ocp.args.StandardSave(_saveable(state)))
+            if evaluator is not None and every and (s + 1) % every == 0 and s + 1 < num_steps:
+                if pending is not None:
+                    flush(pending)
+                    pending = None
+                evals.append(evaluator(graphdef, state, s + 1))
+                ref[:] = [time.perf_counter(), s + 1]  # the rate leaves the evaluation out
         if pending is not None:
             flush(pending)
+        if evaluator is not None:
+            final = max(start, num_steps)
+            done = workdir / EVAL_DIR / f"step_{final:06d}" / "ap.json"
+            if done.is_file() and start >= num_steps:
+                evals.append(json.loads(done.read_text()))
+                print("evaluation at step " + str(final) + " (saved):\n" + _format_eval(evals[-1]), flush=True)
+            else:
+                evals.append(evaluator(graphdef, state, final))
     finally:
         mf.close()
         bar.close()
@@ -575,7 +775,15 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
         manager.wait_until_finished()
         manager.close()
     return {"step": max(start, num_steps), "resumed_from": resumed, "metrics": last_line,
-            "steps_per_s": float(np.mean(rates)) if rates else None, "workdir": str(workdir)}
+            "steps_per_s": float(np.mean(rates)) if rates else None, "workdir": str(workdir),
+            "eval": evals[-1] if evals else None, "evals": [e for e in evals if e is not None],
+            "devices": int(n_dev)}
+
+
+def _format_eval(res: dict[str, Any]) -> str:
+    from jaxgrasp.evaluate import format_table
+
+    return format_table(res)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -593,7 +801,8 @@ def main(argv: list[str] | None = None) -> int:
         print("  " + ", ".join(f"{k} {v:.4g}" for k, v in m.items() if k != "step"))
     if res["steps_per_s"]:
         print(f"  {res['steps_per_s']:.3g} steps/s after the first step")
-    print("  (evaluation after training is not wired in yet: run python -m jaxgrasp.evaluate on a dump)")
+    if res["eval"] is None:
+        print("  (no evaluation: eval.enabled is False or the root has no test scenes)")
     return 0
 
 

@@ -26,9 +26,10 @@ RESUME_TOL = 1e-5  # losses of a resumed run vs the uninterrupted one (same seed
 
 @pytest.fixture(scope="module")
 def root(tmp_path_factory):
-    """1 train scene, 2 objects, 2 views of one camera at 160x90, coarse labels, derived on every frame."""
+    """1 train + 1 test_seen scene, 2 objects, 2 views of one camera at 160x90, coarse labels, derived on
+    every frame."""
     cfg = config_lib.load_config(f"{SYNTH}:tiny_clean")
-    cfg.scenes.train, cfg.scenes.test_seen, cfg.scenes.test_similar, cfg.scenes.test_novel = 1, 0, 0, 0
+    cfg.scenes.train, cfg.scenes.test_seen, cfg.scenes.test_similar, cfg.scenes.test_novel = 1, 1, 0, 0
     cfg.objects_per_scene = (2, 2)
     cfg.num_views = 2
     cfg.width, cfg.height = 160, 90
@@ -39,7 +40,7 @@ def root(tmp_path_factory):
     cfg.derived_view_stride = 1
     out = tmp_path_factory.mktemp("train_root")
     s = synth.run(cfg, out, quiet=True)
-    assert s["complete"] and s["derived_frames_written"] == 2
+    assert s["complete"] and s["derived_frames_written"] == 4
     return out
 
 
@@ -50,6 +51,7 @@ def _cfg(root, **train):
     c.train.num_steps = NUM_STEPS
     c.train.log_every = 1
     c.train.progress = False
+    c.eval.enabled = False  # the CLI run below evaluates; the others only train
     for k, v in train.items():
         c.train[k] = v
     return c
@@ -66,7 +68,7 @@ def reference_run(root, tmp_path_factory):
     wd = tmp_path_factory.mktemp("ref")
     args = ["--config", f"{CONFIG}:small", "--workdir", str(wd), f"data.root={str(root)!r}",
             "data.cameras=('realsense',)", f"train.num_steps={NUM_STEPS}", "train.log_every=1",
-            "train.checkpoint_every=4", "train.progress=False"]
+            "train.checkpoint_every=4", "train.progress=False", "eval.ann_stride=1"]
     assert T.main(args) == 0
     return wd
 
@@ -113,6 +115,42 @@ def test_overfit_one_batch(root):
     assert losses[-1] < 0.7 * losses[0], losses
 
 
+def test_pointnet2_backbone_config_trains(root):
+    """model.backbone = "pointnet2": the registered model trains with the PointNet++ backbone (its
+    parameters are the PointNet2Backbone's + the same heads) and overfits a fixed batch."""
+    from jaxgrasp.models import PointNet2Backbone
+    from flax import nnx
+
+    cfg = _cfg(root)
+    cfg.model.backbone = "pointnet2"
+    model = T.build_model(cfg)
+    assert isinstance(model.backbone, PointNet2Backbone)
+    pn = cfg.model.pointnet2
+    alone = PointNet2Backbone(0, cfg.model.feature_dim, num_centres=pn.num_centres, radii=pn.radii,
+                              samples=pn.samples, sa_mlps=pn.sa_mlps, fp_mlps=pn.fp_mlps, rngs=nnx.Rngs(0))
+
+    def count(m):
+        return sum(x.size for x in jax.tree.leaves(nnx.state(m, nnx.Param)))
+
+    assert count(model.backbone) == count(alone) and count(model) == count(alone) + count(model.heads)
+    data = T.TrainData(root, cfg.data, 2, cfg.seed)
+    try:
+        it = data.batches(0)
+        batch = jax.device_put(next(it))
+        it.close()
+    finally:
+        data.close()
+    _, state, step = T.init_train_state(cfg)
+    losses = []
+    for s in range(NUM_STEPS):
+        state, m = step(state, batch, jax.random.fold_in(jax.random.key(0), s))
+        losses.append(float(m["loss"]))
+    assert np.all(np.isfinite(losses)) and losses[-1] < 0.7 * losses[0], losses
+    cfg.model.backbone = "nope"
+    with pytest.raises(ValueError, match="model.backbone"):
+        T.build_model(cfg)
+
+
 def test_cli_writes_config_metrics_checkpoints(reference_run):
     wd = reference_run
     saved = json.loads((wd / "config.json").read_text())
@@ -139,8 +177,8 @@ def test_kill_and_resume_continues_the_loss_curve(root, reference_run, tmp_path,
     real = T.init_train_state
     kill_after = 11
 
-    def killing(config):
-        graphdef, state, step = real(config)
+    def killing(config, mesh=None):
+        graphdef, state, step = real(config, mesh)
         calls = {"n": 0}
 
         def step_then_die(*a):
@@ -174,8 +212,8 @@ def test_kill_and_resume_continues_the_loss_curve(root, reference_run, tmp_path,
 def test_non_finite_loss_names_the_term(root, tmp_path, monkeypatch):
     real = T.init_train_state
 
-    def nan_at_step_3(config):  # the step's metrics are the loss terms: poison one at step 3
-        graphdef, state, step = real(config)
+    def nan_at_step_3(config, mesh=None):  # the step's metrics are the loss terms: poison one at step 3
+        graphdef, state, step = real(config, mesh)
         calls = {"n": 0}
 
         def poisoned(*a):
@@ -208,3 +246,201 @@ def test_unknown_model_and_bad_fields(root, tmp_path):
     (empty / "scenes" / "scene_0000").mkdir(parents=True)
     with pytest.raises(FileNotFoundError, match="derived labels"):
         T.TrainData(empty, cfg.data, 2, 0)
+
+
+# --------------------------------------------------------------------------
+# evaluation after training, jaxgrasp.detect
+# --------------------------------------------------------------------------
+
+
+def _check_records(g):
+    from jaxgrasp.grasp import GRIPPER
+
+    assert g.ndim == 2 and g.shape[1] == 17 and g.dtype == np.float32 and np.isfinite(g).all()
+    assert np.all(np.diff(g[:, 0]) <= 0)  # by descending score
+    assert np.all((g[:, 1] >= 0) & (g[:, 1] <= GRIPPER.max_width + 1e-6))
+    np.testing.assert_allclose(g[:, 2], 0.02)  # height
+    assert np.all(np.min(np.abs(g[:, 3:4] - np.array([0.01, 0.02, 0.03, 0.04])), axis=1) < 1e-6)  # depth classes
+    r = g[:, 4:13].reshape(-1, 3, 3)
+    np.testing.assert_allclose(r @ np.swapaxes(r, 1, 2), np.broadcast_to(np.eye(3), r.shape), atol=1e-5)
+    np.testing.assert_array_equal(g[:, 16], -1)
+
+
+def test_cli_run_ends_with_the_evaluation(reference_run, root):
+    """The CLI run evaluated its final model on the root's test scene: AP table JSON, a dump per frame,
+    and the same AP as evaluating that dump again; the dump equals the restored checkpoint's detections."""
+    from jaxgrasp import detect as D
+    from jaxgrasp import evaluate as EV
+    from jaxgrasp.data import graspnet as G
+    from jaxgrasp.grasp import load_dump
+
+    wd = reference_run
+    out = wd / T.EVAL_DIR / f"step_{NUM_STEPS:06d}"
+    res = json.loads((out / "ap.json").read_text())
+    assert set(res["splits"]) == {"seen"} and res["step"] == NUM_STEPS
+    for v in res["splits"]["seen"].values():
+        assert 0.0 <= v <= 1.0
+    log = [json.loads(x) for x in (wd / T.EVAL_LOG).read_text().splitlines()]
+    assert log[-1]["step"] == NUM_STEPS and log[-1]["splits"] == res["splits"]
+    groot = G.GraspNetRoot(root)
+    (test_scene,) = groot.scene_ids("test_seen")
+    anns = groot.ann_ids(test_scene, "realsense")
+    assert res["detect"]["frames"] == len(anns) == 2
+    again = EV.evaluate(str(root), str(out / "dump"), "realsense", "all", anns=anns, quiet=True)
+    assert again["splits"] == res["splits"]
+    det = D.Detector.from_workdir(wd)
+    assert det.step == NUM_STEPS
+    for a in anns:
+        saved = load_dump(out / "dump", test_scene, "realsense", a)
+        _check_records(saved)
+        (g,) = det.detect_frames([groot.load_frame(test_scene, "realsense", a)])
+        np.testing.assert_allclose(g, saved, rtol=1e-5, atol=1e-6)  # the in-memory model == the checkpoint
+
+
+def test_detect_cli_one_frame_and_root(reference_run, root, tmp_path):
+    from jaxgrasp import detect as D
+    from jaxgrasp.data import graspnet as G
+    from jaxgrasp.grasp import load_dump
+
+    wd = reference_run
+    sdir = pathlib.Path(root) / "scenes" / "scene_0100" / "realsense"
+    rgb, depth = sdir / "rgb" / "0000.png", sdir / "depth" / "0000.png"
+    out = tmp_path / "g.npy"
+    assert D.main(["--workdir", str(wd), "--rgb", str(rgb), "--depth", str(depth), "--out", str(out),
+                   "--top-k", "8"]) == 0
+    g = np.load(out)
+    _check_records(g)
+    assert len(g) <= 8
+    # the same frame through the API: no workspace, depth within 1 m
+    det = D.Detector.from_workdir(wd, top_k=8)
+    frame = D.single_frame(rgb, depth, "realsense")
+    import dataclasses
+
+    frame = dataclasses.replace(frame, depth=np.where(frame.depth > 1000, 0, frame.depth).astype(np.uint16))
+    (ref,) = det.detect_frames([frame], workspace=None)
+    np.testing.assert_allclose(g, ref, rtol=1e-5, atol=1e-6)
+    # the camK intrinsics of the synthetic root are the realsense preset at that size
+    groot = G.GraspNetRoot(root)
+    fr = groot.load_frame(100, "realsense", 0)
+    np.testing.assert_allclose([frame.intrinsics.fx, frame.intrinsics.cx], [fr.intrinsics.fx, fr.intrinsics.cx],
+                               rtol=1e-6)
+
+    dump = tmp_path / "dump"
+    assert D.main(["--workdir", str(wd), "--root", str(root), "--dump", str(dump), "--split", "seen",
+                   "--batch-size", "2", "--quiet"]) == 0
+    ev = wd / T.EVAL_DIR / f"step_{NUM_STEPS:06d}" / "dump"
+    for a in groot.ann_ids(100, "realsense"):  # batched (2 frames a call) == the evaluation's one at a time
+        np.testing.assert_allclose(load_dump(dump, 100, "realsense", a), load_dump(ev, 100, "realsense", a),
+                                   rtol=1e-5, atol=1e-6)
+
+
+def test_detect_bad_inputs(reference_run, tmp_path, capsys):
+    import cv2
+
+    from jaxgrasp import detect as D
+
+    wd = reference_run
+    z = tmp_path / "zero.png"
+    cv2.imwrite(str(z), np.zeros((90, 160), np.uint16))
+    c = tmp_path / "rgb.png"
+    cv2.imwrite(str(c), np.zeros((90, 160, 3), np.uint8))
+    small = tmp_path / "small.png"
+    cv2.imwrite(str(small), np.zeros((45, 80, 3), np.uint8))
+    bad = tmp_path / "bad.png"
+    bad.write_bytes(b"not a png")
+    cases = [
+        (["--rgb", str(c), "--depth", str(z), "--out", str(tmp_path / "o.npy")], "no valid depth"),
+        (["--rgb", str(small), "--depth", str(z), "--out", str(tmp_path / "o.npy")], "differ in size"),
+        (["--rgb", str(c), "--depth", str(bad), "--out", str(tmp_path / "o.npy")], "not a readable image"),
+        (["--rgb", str(c), "--depth", str(tmp_path / "missing.png"), "--out", "o.npy"], "no depth image"),
+        (["--rgb", str(c)], "needs --rgb, --depth and --out"),
+        (["--root", str(tmp_path)], "--root needs --dump"),
+        ([], "either --rgb"),
+    ]
+    for extra, msg in cases:
+        assert D.main(["--workdir", str(wd), *extra]) == 2, extra
+        assert msg in capsys.readouterr().err, (extra, msg)
+    assert D.main(["--workdir", str(tmp_path), "--rgb", str(c), "--depth", str(z), "--out", "o.npy"]) == 2
+    assert "no trained run" in capsys.readouterr().err
+    with pytest.raises(FileNotFoundError, match="no checkpoint of step 5"):
+        D.Detector.from_workdir(wd, step=5)
+
+
+# --------------------------------------------------------------------------
+# data parallelism
+# --------------------------------------------------------------------------
+
+_SHARDED = r"""
+import json, pathlib, sys
+import jax, numpy as np
+from jaxgrasp import config as config_lib, train as T
+root, cfg_path, workdir = sys.argv[1], sys.argv[2], sys.argv[3]
+assert len(jax.devices()) == 4, jax.devices()
+cfg = config_lib.load_config(cfg_path + ":small")
+cfg.data.root, cfg.data.cameras, cfg.train.batch_size = root, ("realsense",), 4
+cfg.train.num_steps, cfg.train.log_every, cfg.train.progress, cfg.eval.enabled = 3, 1, False, False
+data = T.TrainData(root, cfg.data, 4, cfg.seed)
+it = data.batches(0)
+batches = [next(it) for _ in range(3)]
+it.close(); data.close()
+
+
+def leaves(tree):
+    return [np.asarray(x, np.float64) for x in jax.tree.leaves(T._saveable(tree))]
+
+
+out = {1: [], 4: []}
+for n in (1, 4):
+    mesh = T.make_mesh(n)
+    repl, split = T.shardings(mesh)
+    for s, b in enumerate(batches):  # one step from the initial state on each batch
+        _, state, step = T.init_train_state(cfg, mesh)
+        b = jax.device_put(b, split)
+        assert len(b["points"].sharding.device_set) == n
+        state, m = step(state, b, jax.random.fold_in(jax.random.key(1), s))
+        assert len(jax.tree.leaves(state)[0].sharding.device_set) == n
+        # Adam's first moment after one step is 0.1 x the gradient
+        out[n].append(({k: float(v) for k, v in m.items()}, leaves(state[1].opt_state[0].mu)))
+res = {"steps": []}
+for (m1, g1), (m4, g4) in zip(out[1], out[4]):
+    # relative to the largest gradient: biases ahead of a BatchNorm (and attention key biases) have an
+    # exactly-zero gradient in exact arithmetic, so theirs is float noise that differs in any reduction order
+    res["steps"].append({"m1": m1, "m4": m4,
+                         "grad_rel": max(float(np.max(np.abs(a - b), initial=0.0)) for a, b in zip(g1, g4))
+                         / max(float(np.max(np.abs(a), initial=0.0)) for a in g1)})
+r = T.train_and_evaluate(cfg, workdir)  # the trainer itself over the 4-device mesh (same compiled step)
+res["trainer"] = {"devices": r["devices"], "step": r["step"],
+                  "lines": len(pathlib.Path(workdir, T.METRICS_NAME).read_text().splitlines())}
+json.dump(res, sys.stdout)
+"""
+SHARD_TOL = 1e-4  # float32 reductions in another order (BatchNorm statistics, batch means across devices)
+GRAD_TOL = 1e-3  # gradients, relative to the largest one (measured 1e-5 - 2e-4)
+
+
+def test_sharded_step_equals_single_device(root, tmp_path):
+    """XLA_FLAGS=--xla_force_host_platform_device_count=4: the train step sharded over 4 CPU devices
+    (batch 4, one sample a device) equals the same step on one device, from the same state, on 3 batches:
+    every loss term and every gradient; and ``train_and_evaluate`` runs over the 4-device mesh.
+
+    Not compared: parameters after several steps. The seeds are the FPS of the points whose *predicted*
+    graspness passes 0.1, a discontinuous choice: parameters that differ by float noise (~1e-8) flip a
+    seed after 1-2 steps of this tiny model, and the runs then diverge as two seeds would."""
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4", "JAX_PLATFORMS": "cpu"}
+    script = tmp_path / "sharded.py"
+    script.write_text(_SHARDED)
+    r = subprocess.run([sys.executable, str(script), str(root), CONFIG, str(tmp_path / "wd")], env=env,
+                       capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-3000:]
+    res = json.loads(r.stdout.strip().splitlines()[-1])
+    terms = list(economic.LOSS_WEIGHTS) + ["loss", "seeds", "supervised"]
+    assert len(res["steps"]) == 3
+    for s, st in enumerate(res["steps"]):
+        for k in terms:
+            np.testing.assert_allclose(st["m4"][k], st["m1"][k], rtol=SHARD_TOL, atol=SHARD_TOL, err_msg=f"{k} @ {s}")
+        assert st["grad_rel"] < GRAD_TOL, (s, st["grad_rel"])
+    assert len({st["m1"]["loss"] for st in res["steps"]}) == 3  # three different batches
+    assert res["trainer"] == {"devices": 4, "step": 3, "lines": 3}

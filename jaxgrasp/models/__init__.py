@@ -5,6 +5,8 @@
   minkunet  MinkUNet14D, the GSNet / EconomicGrasp sparse conv backbone
             (``MinkUNet14D``, ``SparseConv``, ``SparseConvTranspose``,
             ``MaskedBatchNorm``, ``BasicBlock``, ``build_geometry``)
+  pointnet2 the PointNet++ backbone (graspnet-baseline's, with masks), the
+            config alternative to MinkUNet14D (``PointNet2Backbone``)
   economic  EconomicGrasp's heads (objectness / graspness, seeds, views,
             cylinder grouping, grasp head), ``economic_loss``, ``decode``,
             ``postprocess``
@@ -21,6 +23,7 @@ from .minkunet import (
     default_capacities,
 )
 from .economic import EconomicHeads, decode, economic_loss, postprocess
+from .pointnet2 import PointNet2Backbone
 from .sparse import masked_moments, sparse_conv, sparse_conv_transpose
 
 __all__ = [
@@ -29,6 +32,7 @@ __all__ = [
     "Geometry",
     "MaskedBatchNorm",
     "MinkUNet14D",
+    "PointNet2Backbone",
     "SparseConv",
     "SparseConvTranspose",
     "build_geometry",
