@@ -55,7 +55,7 @@ def main():
     ap.add_argument("--repeats", type=int, default=10)
     ap.add_argument("--backbones", default="minkunet,pointnet2")
     a = ap.parse_args()
-    spec = a.config or (T.DEFAULT_CONFIG + (":small" if a.small else ":full"))
+    spec = a.config or (T.CONFIG_FILE + (":small" if a.small else ":full"))
     base = config_lib.load_config(spec)
     root = a.root or str(T.default_data_root(base.data.synth_variant, quiet=False))
     base.data.root = root

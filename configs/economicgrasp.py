@@ -1,5 +1,6 @@
 """EconomicGrasp training: ``python -m jaxgrasp.train``.
 
+    python -m jaxgrasp.train                                                                      # = :demo, workdir/train
     python -m jaxgrasp.train --config configs/economicgrasp.py --workdir runs/econ               # reference sizes
     python -m jaxgrasp.train --config configs/economicgrasp.py:small --workdir /tmp/econ_small   # ~1 min on a CPU
     python -m jaxgrasp.train --config configs/economicgrasp.py:small --workdir W data.root=/data/graspnet train.num_steps=50
@@ -8,6 +9,10 @@ Variants:
   ''/full  EconomicGrasp's reference sizes: MinkUNet14D (INIT_DIM 32, PLANES 32 64 128 256
            192 192 192 192, 512 output channels, 0.005 m voxels), 20,000 points, 1024
            seeds, Adam 1e-3 with cosine decay, batch 4.
+  demo     what ``python -m jaxgrasp.train`` runs without arguments: about 10 minutes
+           on a 2-core CPU from nothing (the tiny synthetic set generated on first use,
+           ~2 min; 600 steps at batch 2, ~5 min; evaluation of its test scenes, ~1 min):
+           4096 points, 128 seeds, INIT_DIM 16, planes 16-32, 64 output channels.
   small    tiny capacities for a CPU smoke run: 2048 points, 64 seeds, a narrow backbone
            (INIT_DIM 8, planes 8-16, 32 output channels), batch 2, 40 steps, XLA
            optimisation level 0 (the compile dominates such a run).
@@ -20,8 +25,9 @@ import ml_collections
 
 
 def get_config(variant: str = "") -> ml_collections.ConfigDict:
-    if variant not in ("", "full", "small"):
-        raise ValueError(f"configs/economicgrasp.py: unknown variant {variant!r} (expected '', 'full' or 'small')")
+    if variant not in ("", "full", "demo", "small"):
+        raise ValueError(f"configs/economicgrasp.py: unknown variant {variant!r} (expected '', 'full', 'demo' or "
+                         "'small')")
     c = ml_collections.ConfigDict()
     c.variant = variant or "full"
     c.seed = 0  # model init, data order, per-step PRNG keys: everything follows from it
@@ -90,6 +96,18 @@ def get_config(variant: str = "") -> ml_collections.ConfigDict:
     c.eval.anns = ()  # explicit frame ids instead of the stride
     c.eval.scorer = "mesh"  # jaxgrasp.evaluate --score: exact-mesh force closure, or "sdf" (the reference's)
 
+    if variant == "demo":
+        c.data.num_points = 4096
+        c.data.label_capacity = 4096
+        c.model.init_dim = 16
+        c.model.planes = (16, 32, 32, 32, 32, 32, 32, 32)
+        c.model.feature_dim = 64
+        c.model.num_seeds = 128
+        c.train.batch_size = 2
+        c.train.num_steps = 600
+        c.train.checkpoint_every = 100
+        c.train.log_every = 20
+        c.eval.ann_stride = 32
     if variant == "small":
         c.data.num_points = 2048
         c.data.label_capacity = 1024

@@ -4,6 +4,7 @@ Usage::
 
     python -m jaxgrasp.train --config configs/economicgrasp.py[:variant] --workdir DIR [key=value ...]
     python -m jaxgrasp.train --config configs/economicgrasp.py:small --workdir /tmp/econ   # ~1 min on a CPU
+    python -m jaxgrasp.train                      # configs/economicgrasp.py:demo in workdir/train, ~10 min CPU
 
 What a run does (``train_and_evaluate(config, workdir)``):
 
@@ -40,8 +41,22 @@ What a run does (``train_and_evaluate(config, workdir)``):
   seeds, supervised seeds, steps/s, samples/s; lines past the restored step
   are dropped on resume), a tqdm bar.
 
-Not yet here (issue 8): periodic / final AP evaluation, TensorBoard, data
-parallelism over devices, the PointNet++ backbone.
+* data parallel: a 1-D device mesh ``("batch",)`` over ``train.num_devices``
+  local devices (0 = all; ``make_mesh``); the state is replicated, each batch
+  array split along B (a multiple of the device count); the jitted step is
+  the same function on 1 or n devices (XLA inserts the cross-device
+  reductions of the batch means and BatchNorm statistics).
+* evaluation (``eval`` config): at the end, and every ``eval.every`` steps,
+  the model in eval mode detects (``jaxgrasp.detect.Detector``) every
+  ``eval.ann_stride``-th frame of the root's test scenes (``eval.split``,
+  camera ``eval.camera``) into ``workdir/eval/step_%06d/dump``, which
+  ``jaxgrasp.evaluate`` scores (``eval.scorer``): ``ap.json`` there, a line in
+  ``workdir/eval.jsonl``, the AP table (AP, AP_0.8, AP_0.4 per split) printed.
+  A root without test scenes skips it with a note.
+
+Without arguments, ``python -m jaxgrasp.train`` runs ``configs/economicgrasp.py:demo``
+in ``workdir/train`` on the synthetic default (about 10 minutes on a 2-core CPU).
+TensorBoard is not written (metrics.jsonl only).
 """
 
 from __future__ import annotations
@@ -83,7 +98,9 @@ __all__ = [
 ]
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
-DEFAULT_CONFIG = str(REPO / "configs" / "economicgrasp.py")
+CONFIG_FILE = str(REPO / "configs" / "economicgrasp.py")
+DEFAULT_CONFIG = CONFIG_FILE + ":demo"
+"""What ``python -m jaxgrasp.train`` runs without --config (about 10 minutes on a 2-core CPU)."""
 METRICS_NAME = "metrics.jsonl"
 CHECKPOINT_DIR = "checkpoints"
 _RESUME_MAY_CHANGE = ("train.num_steps", "train.checkpoint_every", "train.keep_checkpoints", "train.log_every",

@@ -86,10 +86,16 @@ def farthest_point_sample(
       ValueError: points not (..., N, 3), mask shape not points.shape[:-1],
         num_samples not an int >= 1, backend not "jnp" / "pallas".
       TypeError: points not floating point, mask not bool.
+
+    Differentiable callers: the points are ``stop_gradient``-ed (integer
+    outputs); ``jax.grad`` through code that gathers ``points[indices]`` works.
     """
     if backend not in ("jnp", "pallas"):
         raise ValueError(f"backend in {_WHERE}: expected 'jnp' or 'pallas', got {backend!r}")
     points, mask, num_samples, _ = check_fps_inputs(points, num_samples, mask)
+    # indices carry no gradient; without this, jax.grad through a caller (w.r.t. the points)
+    # fails inside the loop (a symbolic-zero tangent reaches a reshape)
+    points = jax.lax.stop_gradient(points)
     if backend == "pallas":
         from . import sampling_pallas  # imported on use: keeps jax.experimental.pallas out of plain imports
 

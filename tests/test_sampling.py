@@ -255,3 +255,21 @@ def test_property_greedy_farthest(n, m, seed, scale, p_valid):
             d_prev = d_i
         mind = np.minimum(mind, ((q - q[picks[i]]) ** 2).sum(1))
     np.testing.assert_array_equal(idx, fps_reference(p, m, mask)[0])
+
+
+def test_gradient_through_gathered_picks():
+    """jax.grad of a loss of points[fps indices] w.r.t. the points: 1 at every picked coordinate
+    (the picks carry no gradient themselves), batched too."""
+    rng = np.random.default_rng(3)
+    pts = jnp.asarray(rng.normal(size=(2, 50, 3)).astype(np.float32))
+
+    def loss(p):
+        idx, _ = farthest_point_sample(p, 8)
+        return jnp.sum(jnp.take_along_axis(p, idx[..., None], axis=1))
+
+    g = np.asarray(jax.grad(loss)(pts))
+    idx, _ = farthest_point_sample(pts, 8)
+    want = np.zeros((2, 50, 3), np.float32)
+    for b in range(2):
+        want[b, np.asarray(idx[b])] = 1.0
+    np.testing.assert_array_equal(g, want)
