@@ -444,3 +444,36 @@ def test_sharded_step_equals_single_device(root, tmp_path):
         assert st["grad_rel"] < GRAD_TOL, (s, st["grad_rel"])
     assert len({st["m1"]["loss"] for st in res["steps"]}) == 3  # three different batches
     assert res["trainer"] == {"devices": 4, "step": 3, "lines": 3}
+
+
+def test_default_data_root_generates_once(tmp_path, monkeypatch):
+    """data.root = '' -> the synthetic default is generated into $JAXGRASP_CACHE/<variant> on first use
+    (a complete root, with derived labels) and reused after, without running the generator again."""
+    real_load = config_lib.load_config
+
+    def shrunk(spec):
+        cfg = real_load(spec)
+        if spec.startswith(SYNTH):
+            cfg.scenes.train, cfg.scenes.test_seen, cfg.scenes.test_similar, cfg.scenes.test_novel = 1, 0, 0, 0
+            cfg.objects_per_scene = (1, 1)
+            cfg.num_views, cfg.width, cfg.height, cfg.cameras = 1, 160, 90, ("realsense",)
+            cfg.label_spacing, cfg.derived_view_stride, cfg.workers = 0.03, 1, 1
+        return cfg
+
+    calls = []
+    real_run = synth.run
+
+    def counting(cfg, out, **kw):
+        calls.append(str(out))
+        return real_run(cfg, out, **kw)
+
+    monkeypatch.setattr(T.config_lib, "load_config", shrunk)
+    monkeypatch.setattr(synth, "run", counting)
+    monkeypatch.setenv("JAXGRASP_CACHE", str(tmp_path / "cache"))
+    out = T.default_data_root("tiny")
+    assert out == tmp_path / "cache" / "tiny" and calls == [str(out)]
+    assert json.loads((out / synth.SUMMARY_NAME).read_text())["complete"]
+    data = T.TrainData(out, _cfg(out).data, 1, 0)  # trainable: frames with derived labels
+    data.close()
+    assert data.frames == [(0, "realsense", 0)]
+    assert T.default_data_root("tiny") == out and len(calls) == 1  # reused
