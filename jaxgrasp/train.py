@@ -775,6 +775,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
                 ref[:] = [time.perf_counter(), s + 1]  # the rate leaves the evaluation out
         if pending is not None:
             flush(pending)
+        bar.close()
         if evaluator is not None:
             final = max(start, num_steps)
             done = workdir / EVAL_DIR / f"step_{final:06d}" / "ap.json"
