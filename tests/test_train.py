@@ -96,15 +96,20 @@ def test_data_batches_fixed_shape_and_reproducible(root):
     assert a["label_mask"].any()
 
 
-def test_overfit_one_batch(root):
-    cfg = _cfg(root)
-    data = T.TrainData(root, cfg.data, 2, cfg.seed)
+def _first_batch(root, cfg, batch_size: int = 2):
+    data = T.TrainData(root, cfg.data, batch_size, cfg.seed)
     try:
         it = data.batches(0)
         batch = jax.device_put(next(it))
         it.close()
     finally:
         data.close()
+    return batch
+
+
+def test_overfit_one_batch(root):
+    cfg = _cfg(root)
+    batch = _first_batch(root, cfg)
     _, state, step = T.init_train_state(cfg)
     key = jax.random.key(0)
     losses = []
@@ -133,13 +138,7 @@ def test_pointnet2_backbone_config_trains(root):
         return sum(x.size for x in jax.tree.leaves(nnx.state(m, nnx.Param)))
 
     assert count(model.backbone) == count(alone) and count(model) == count(alone) + count(model.heads)
-    data = T.TrainData(root, cfg.data, 2, cfg.seed)
-    try:
-        it = data.batches(0)
-        batch = jax.device_put(next(it))
-        it.close()
-    finally:
-        data.close()
+    batch = _first_batch(root, cfg)
     _, state, step = T.init_train_state(cfg)
     losses = []
     for s in range(NUM_STEPS):

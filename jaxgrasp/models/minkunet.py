@@ -69,6 +69,35 @@ NUM_LEVELS = 5  # tensor strides 1, 2, 4, 8, 16
 
 
 # ----------------------------------------------------------------------------
+# input checks (shared by the backbones)
+
+
+def check_backbone_inputs(points, point_mask, features, in_channels: int, where: str):
+    """A backbone's (points (B, N, 3) float, point_mask (B, N) bool or None, features
+    (B, N, in_channels) float or None), checked statically. Returns (points float32,
+    mask (None -> all True), features: given -> as is; None -> ones (B, N, in_channels),
+    or None when in_channels is 0). Raises TypeError / ValueError naming ``where``."""
+    _checks.check_float("points", points, where)
+    if np.ndim(points) != 3 or np.shape(points)[-1] != 3:
+        raise ValueError(f"points in {where}: expected shape (B, N, 3), got {_checks.shape_str(np.shape(points))}")
+    b, n, _ = np.shape(points)
+    points = jnp.asarray(points, jnp.float32)
+    if point_mask is None:
+        point_mask = jnp.ones((b, n), bool)
+    elif tuple(np.shape(point_mask)) != (b, n) or getattr(point_mask, "dtype", None) != jnp.bool_:
+        raise ValueError(f"point_mask in {where}: expected a ({b}, {n}) bool array (points.shape[:2]), got "
+                         f"{_checks.shape_str(np.shape(point_mask))} {getattr(point_mask, 'dtype', None)}")
+    if features is None:
+        features = jnp.ones((b, n, in_channels), jnp.float32) if in_channels else None
+    else:
+        _checks.check_float("features", features, where)
+        if tuple(np.shape(features)) != (b, n, in_channels):
+            raise ValueError(f"features in {where}: expected shape ({b}, {n}, {in_channels}) (B, N, in_channels), "
+                             f"got {_checks.shape_str(np.shape(features))}")
+    return points, point_mask, features
+
+
+# ----------------------------------------------------------------------------
 # layers
 
 
@@ -340,24 +369,9 @@ class MinkUNet14D(nnx.Module):
         Raises:
           ValueError / TypeError: shapes / dtypes (static checks).
         """
-        where = "MinkUNet14D"
-        _checks.check_float("points", points, where)
-        if np.ndim(points) != 3 or np.shape(points)[-1] != 3:
-            raise ValueError(f"points in {where}: expected shape (B, N, 3), got {_checks.shape_str(np.shape(points))}")
-        b, n, _ = np.shape(points)
-        points = jnp.asarray(points, jnp.float32)
-        if point_mask is None:
-            point_mask = jnp.ones((b, n), bool)
-        elif tuple(np.shape(point_mask)) != (b, n) or getattr(point_mask, "dtype", None) != jnp.bool_:
-            raise ValueError(f"point_mask in {where}: expected a ({b}, {n}) bool array, got "
-                             f"{_checks.shape_str(np.shape(point_mask))} {getattr(point_mask, 'dtype', None)}")
-        if features is None:
-            features = jnp.ones((b, n, self.in_channels), jnp.float32)
-        else:
-            _checks.check_float("features", features, where)
-            if tuple(np.shape(features)) != (b, n, self.in_channels):
-                raise ValueError(f"features in {where}: expected shape ({b}, {n}, {self.in_channels}), "
-                                 f"got {_checks.shape_str(np.shape(features))}")
+        points, point_mask, features = check_backbone_inputs(points, point_mask, features, self.in_channels,
+                                                             "MinkUNet14D")
+        b, n, _ = points.shape
         caps = self.level_capacities(n)
         geo = build_geometry(points, point_mask, self.voxel_size, caps)
         v = geo.levels

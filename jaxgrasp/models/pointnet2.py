@@ -76,11 +76,10 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from jaxgrasp import _checks
 from jaxgrasp.kernels import grouping as _grouping
 from jaxgrasp.kernels import sampling as _sampling
 
-from .minkunet import MaskedBatchNorm
+from .minkunet import MaskedBatchNorm, check_backbone_inputs
 
 __all__ = [
     "FeaturePropagation",
@@ -376,24 +375,9 @@ class PointNet2Backbone(nnx.Module):
         Raises:
           ValueError / TypeError: shapes / dtypes (static checks).
         """
-        where = "PointNet2Backbone"
-        _checks.check_float("points", points, where)
-        if np.ndim(points) != 3 or np.shape(points)[-1] != 3:
-            raise ValueError(f"points in {where}: expected shape (B, N, 3), got {_checks.shape_str(np.shape(points))}")
-        b, n, _ = np.shape(points)
-        points = jnp.asarray(points, jnp.float32)
-        if point_mask is None:
-            point_mask = jnp.ones((b, n), bool)
-        elif tuple(np.shape(point_mask)) != (b, n) or getattr(point_mask, "dtype", None) != jnp.bool_:
-            raise ValueError(f"point_mask in {where}: expected a ({b}, {n}) bool array (points.shape[:2]), got "
-                             f"{_checks.shape_str(np.shape(point_mask))} {getattr(point_mask, 'dtype', None)}")
-        if features is None:
-            features = jnp.ones((b, n, self.in_channels), jnp.float32) if self.in_channels else None
-        else:
-            _checks.check_float("features", features, where)
-            if tuple(np.shape(features)) != (b, n, self.in_channels):
-                raise ValueError(f"features in {where}: expected shape ({b}, {n}, {self.in_channels}) "
-                                 f"(B, N, in_channels), got {_checks.shape_str(np.shape(features))}")
+        points, point_mask, features = check_backbone_inputs(points, point_mask, features, self.in_channels,
+                                                             "PointNet2Backbone")
+        b, n, _ = points.shape
         mask = jnp.asarray(point_mask) & jnp.all(jnp.isfinite(points), axis=-1)
         points = jnp.where(mask[..., None], points, 0.0)
         if features is not None:
