@@ -68,6 +68,8 @@ def get_config(variant: str = "") -> ml_collections.ConfigDict:
     c.train = ml_collections.ConfigDict()
     c.train.batch_size = 4
     c.train.num_steps = 20000
+    c.train.epochs = 0  # > 0: num_steps = ceil(epochs x training frames / batch_size), set at the start
+    c.train.init_from = ""  # a run folder whose latest parameters initialise this run (matching names/shapes)
     c.train.optimizer = "adam"  # or "sgd" (with momentum)
     c.train.momentum = 0.9  # sgd only
     c.train.learning_rate = 1e-3

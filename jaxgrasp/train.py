@@ -103,7 +103,7 @@ DEFAULT_CONFIG = CONFIG_FILE + ":demo"
 """What ``python -m jaxgrasp.train`` runs without --config (about 10 minutes on a 2-core CPU)."""
 METRICS_NAME = "metrics.jsonl"
 CHECKPOINT_DIR = "checkpoints"
-_RESUME_MAY_CHANGE = ("train.num_steps", "train.checkpoint_every", "train.keep_checkpoints", "train.log_every",
+_RESUME_MAY_CHANGE = ("train.num_steps", "train.epochs", "train.init_from", "train.checkpoint_every", "train.keep_checkpoints", "train.log_every",
                       "train.progress", "train.num_devices", "data.workers", "data.prefetch", "eval.*", "detect.*")
 """Config fields a resumed run may change (bookkeeping, not what the run computes per step;
 ``section.*`` = every field of the section). ``train.num_steps`` changes the cosine schedule's
@@ -132,7 +132,7 @@ class EconomicGrasp(nnx.Module):
       rngs: nnx.Rngs with ``params`` and ``dropout`` streams.
     """
 
-    def __init__(self, cfg: ml_collections.ConfigDict, *, rngs: nnx.Rngs):
+    def __init__(self, cfg: ml_collections.ConfigDict, *, rngs: nnx.Rngs, heads: Callable | None = None):
         from jaxgrasp.models import EconomicHeads, MinkUNet14D, PointNet2Backbone
 
         kind = cfg.get("backbone", "minkunet")
@@ -148,9 +148,9 @@ class EconomicGrasp(nnx.Module):
                                               fp_mlps=tuple(map(tuple, pn.fp_mlps)), rngs=rngs)
         else:
             raise ValueError(f"model.backbone: expected 'minkunet' or 'pointnet2', got {kind!r}")
-        self.heads = EconomicHeads(int(cfg.feature_dim), num_seeds=int(cfg.num_seeds), num_views=int(cfg.num_views),
-                                   graspness_threshold=float(cfg.graspness_threshold), dropout=float(cfg.dropout),
-                                   rngs=rngs)
+        heads = heads or EconomicHeads
+        self.heads = heads(int(cfg.feature_dim), num_seeds=int(cfg.num_seeds), num_views=int(cfg.num_views),
+                           graspness_threshold=float(cfg.graspness_threshold), dropout=float(cfg.dropout), rngs=rngs)
 
     def __call__(self, points: jax.Array, point_mask: jax.Array, *, targets: Mapping[str, jax.Array] | None = None,
                  key: jax.Array | None = None) -> dict[str, Any]:
@@ -191,8 +191,23 @@ def build_economicgrasp(config: ml_collections.ConfigDict, rngs: nnx.Rngs) -> Ec
     return EconomicGrasp(config.model, rngs=rngs)
 
 
+def build_msgeograsp(config: ml_collections.ConfigDict, rngs: nnx.Rngs) -> EconomicGrasp:
+    """``MODELS["msgeograsp"]``: EconomicGrasp with MSGeoGrasp's grouping (``models.msgeo.MSGeoHeads``;
+    ``model.ms`` / ``model.geo`` switch the two modules, ``model.ms_radii`` / ``model.ms_samples``
+    the scales; ms = geo = False is EconomicGrasp)."""
+    import functools
+
+    from jaxgrasp.models.msgeo import MSGeoHeads
+
+    m = config.model
+    heads = functools.partial(MSGeoHeads, ms=bool(m.ms), geo=bool(m.geo), radii=tuple(m.ms_radii),
+                              nsamples=tuple(m.ms_samples))
+    return EconomicGrasp(m, rngs=rngs, heads=heads)
+
+
 MODELS: dict[str, Callable[[ml_collections.ConfigDict, nnx.Rngs], nnx.Module]] = {
     "economicgrasp": build_economicgrasp,
+    "msgeograsp": build_msgeograsp,
 }
 """name -> build(config, rngs) -> nnx.Module with ``loss(batch, key) -> (total, terms, extras)``
 (training) and ``predict(points, point_mask) -> Grasps (B, M)`` (inference, ``jaxgrasp.detect``)."""
@@ -576,6 +591,47 @@ def load_model(config: ml_collections.ConfigDict, workdir: str | os.PathLike, st
     return model, int(step)
 
 
+def init_from(graphdef: nnx.GraphDef, state: nnx.State, source: str | os.PathLike, *, quiet: bool = True
+              ) -> nnx.State:
+    """Fresh (model, optimizer) ``state`` with the model's parameters and BatchNorm statistics
+    replaced by those of run folder ``source`` (its config.json + latest checkpoint) wherever
+    the names and shapes match (e.g. a stage-1 MS model under the MS+Geo model: everything
+    but the Geo projection). The optimizer state stays fresh. Raises ValueError when nothing
+    matches, FileNotFoundError for a folder without a run."""
+    from jaxgrasp import detect as D
+
+    src_cfg = D.load_config_json(source)
+    src_model, src_step = load_model(src_cfg, source)
+    model, opt = nnx.merge(graphdef, state)
+    src = nnx.to_pure_dict(nnx.state(src_model, nnx.Not(nnx.RngState)))
+    dst_state = nnx.state(model, nnx.Not(nnx.RngState))
+    dst = nnx.to_pure_dict(dst_state)
+    counts = {"copied": 0, "new": 0, "shape": 0}
+
+    def merge(d, s_):
+        for k, v in d.items():
+            if isinstance(v, dict):
+                merge(v, s_.get(k, {}) if isinstance(s_, dict) else {})
+            elif isinstance(s_, dict) and k in s_ and not isinstance(s_[k], dict):
+                if np.shape(s_[k]) == np.shape(v):
+                    d[k] = jnp.asarray(s_[k], jnp.asarray(v).dtype)
+                    counts["copied"] += 1
+                else:
+                    counts["shape"] += 1
+            else:
+                counts["new"] += 1
+
+    merge(dst, src)
+    if counts["copied"] == 0:
+        raise ValueError(f"train.init_from {source}: no parameter of that run matches this model's names and shapes")
+    nnx.replace_by_pure_dict(dst_state, dst)
+    nnx.update(model, dst_state)
+    if not quiet:
+        print(f"train: initialised from {source} (step {src_step}): {counts['copied']} arrays copied, "
+              f"{counts['new']} new, {counts['shape']} of another shape (kept fresh)", flush=True)
+    return nnx.state((model, opt))
+
+
 # --------------------------------------------------------------------------
 # evaluation
 # --------------------------------------------------------------------------
@@ -677,10 +733,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
         v = tc[name]
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:
             raise ValueError(f"train.{name}: expected an int >= 1, got {v!r}")
-    _check_resume_config(config, workdir / "config.json")
-    config_lib.save_config(config, workdir)
     progress = bool(tc.progress)
-
     mesh = make_mesh(int(tc.get("num_devices", 0)))
     n_dev = mesh.devices.size
     if int(tc.batch_size) % n_dev:
@@ -690,6 +743,18 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
 
     root = config.data.root or default_data_root(config.data.synth_variant, quiet=not progress)
     data = TrainData(root, config.data, tc.batch_size, config.seed)
+    epochs = tc.get("epochs", 0)
+    if isinstance(epochs, bool) or not isinstance(epochs, (int, float)) or epochs < 0:
+        data.close()
+        raise ValueError(f"train.epochs: expected a number >= 0 (0 = use train.num_steps), got {epochs!r}")
+    if epochs > 0:  # the schedule's length follows the training set
+        tc.num_steps = max(1, math.ceil(float(epochs) * len(data.frames) / int(tc.batch_size)))
+    try:
+        _check_resume_config(config, workdir / "config.json")
+    except ValueError:
+        data.close()
+        raise
+    config_lib.save_config(config, workdir)
 
     graphdef, state, step_fn = init_train_state(config, mesh)
 
@@ -701,6 +766,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     if start:
         state = jax.device_put(_restore(manager, start, state), repl)
         resumed = start
+    elif tc.get("init_from", ""):
+        state = jax.device_put(init_from(graphdef, state, tc.init_from, quiet=not progress), repl)
     metrics_path = workdir / METRICS_NAME
     if metrics_path.is_file():  # drop lines a resumed run will redo
         keep = [ln for ln in metrics_path.read_text().splitlines() if ln.strip() and json.loads(ln)["step"] <= start]

@@ -476,3 +476,36 @@ def test_default_data_root_generates_once(tmp_path, monkeypatch):
     data.close()
     assert data.frames == [(0, "realsense", 0)]
     assert T.default_data_root("tiny") == out and len(calls) == 1  # reused
+
+
+def test_msgeograsp_two_stage_schedule(root, tmp_path):
+    """configs/msgeograsp.py: stage 1 (ms) trains; stage 2 (msgeo, train.init_from = stage 1) starts
+    from stage 1's parameters everywhere but the new Geo projection, trains, and evaluates; train.epochs
+    sets the step count from the training set (2 frames, batch 2: 3 epochs = 3 steps)."""
+    from flax import nnx
+
+    def cfg(variant, **kw):
+        c = config_lib.load_config(f"{REPO}/configs/msgeograsp.py:{variant}")
+        c.data.root, c.data.cameras, c.train.progress, c.eval.enabled = str(root), ("realsense",), False, False
+        c.train.checkpoint_every, c.train.log_every = 2, 1
+        for k, v in kw.items():
+            c.train[k] = v
+        return c
+
+    s1 = T.train_and_evaluate(cfg("ms-small", epochs=3), tmp_path / "s1")
+    assert s1["step"] == 3 and json.loads((tmp_path / "s1" / "config.json").read_text())["train"]["num_steps"] == 3
+    m1, _ = T.load_model(cfg("ms-small"), tmp_path / "s1")
+    c2 = cfg("msgeo-small", init_from=str(tmp_path / "s1"), num_steps=2)
+    graphdef, state, _ = T.init_train_state(c2)
+    started = T.init_from(graphdef, state, tmp_path / "s1")
+    m2, _ = nnx.merge(graphdef, started)
+    p1 = nnx.to_pure_dict(nnx.state(m1, nnx.Param))
+    p2 = nnx.to_pure_dict(nnx.state(m2, nnx.Param))
+    np.testing.assert_array_equal(np.asarray(p2["heads"]["mlp1"][0]["layers"][0]["kernel"]),
+                                  np.asarray(p1["heads"]["mlp1"][0]["layers"][0]["kernel"]))
+    np.testing.assert_array_equal(np.asarray(p2["backbone"]["final"]["kernel"]), np.asarray(p1["backbone"]["final"]["kernel"]))
+    assert "geo_proj" in p2["heads"] and "geo_proj" not in p1["heads"]
+    s2 = T.train_and_evaluate(c2, tmp_path / "s2")
+    assert s2["step"] == 2 and np.isfinite(s2["metrics"]["loss"])
+    with pytest.raises(ValueError, match="unknown variant"):
+        config_lib.load_config(f"{REPO}/configs/msgeograsp.py:msgeo-huge")

@@ -341,8 +341,14 @@ class _Attention(nnx.Module):
                                           rngs=rngs)
         self.norm = nnx.LayerNorm(dim, epsilon=1e-5, rngs=rngs)
 
-    def __call__(self, x):
-        return self.norm(x + self.mha(x, x, x))
+    def __call__(self, x, key_mask=None):
+        """x (R, K, D); key_mask (R, K) bool or None: queries attend to True keys only
+        (a row without any True key attends to all: its outputs are masked downstream)."""
+        mask = None
+        if key_mask is not None:
+            km = key_mask | ~jnp.any(key_mask, axis=-1, keepdims=True)
+            mask = jnp.broadcast_to(km[:, None, None, :], (x.shape[0], 1, x.shape[1], x.shape[1]))
+        return self.norm(x + self.mha(x, x, x, mask=mask))
 
 
 class EconomicHeads(nnx.Module):
@@ -373,6 +379,43 @@ class EconomicHeads(nnx.Module):
         self.width_out = nnx.Linear(64, 1, rngs=rngs)
         self.score_out = nnx.Linear(64, len(SCORE_BINS), rngs=rngs)
         self.template = nnx.Variable(jnp.asarray(template_rotations(num_views)))
+
+    def group_features(self, feat: jax.Array, seed_xyz: jax.Array, seed_mask: jax.Array, rot: jax.Array
+                       ) -> tuple[jax.Array, dict[str, jax.Array]]:
+        """Cylinder grouping among the seeds and the grouped-feature encoder (EconomicGrasp's
+        ``Cylinder_Grouping_Global_Interaction``): feat (B, M, C) seed features, seed_xyz (B, M, 3)
+        camera frame m, seed_mask (B, M), rot (B, M, 3, 3) view frames -> ((B, M, 256) per-seed
+        features, {"group_index": (B, M, K)}). Subclasses (MSGeoGrasp) replace this step."""
+        gidx, local = group_in_cylinders(seed_xyz, seed_mask, rot, radius=self.radius, hmin=self.hmin,
+                                         hmax=self.hmax, nsample=self.nsample)
+        x = self.encode_group(self.mlp1, self.mlp2, feat, seed_xyz, seed_mask, gidx, local)
+        return x, {"group_index": gidx}
+
+    def encode_group(self, mlp1, mlp2, feat, seed_xyz, seed_mask, gidx, local, slot_mask=None):
+        """One cylinder scale: [local coords, grouped seed features] -> mlp1 -> cat seed xyz ->
+        local self-attention over the K slots -> mlp2 -> max over the slots.
+
+        feat (B, M, C), seed_xyz (B, M, 3), seed_mask (B, M), gidx (B, M, K) into the seeds,
+        local (B, M, K, 3) normalised view-frame coords; slot_mask (B, M, K) bool or None.
+        None = EconomicGrasp's behaviour (every slot counts; padded slots repeat the first
+        hit, as the CUDA query pads); given = padded slots take no part (attention keys,
+        BatchNorm statistics, the max). Returns (B, M, 256).
+        """
+        b, m, k = gidx.shape
+        gfeat = jax.vmap(lambda f, i: f[i])(feat, gidx)  # (B, M, K, C)
+        m4 = seed_mask[:, :, None, None]
+        if slot_mask is not None:
+            m4 = m4 & slot_mask[..., None]
+        x = mlp1(jnp.concatenate([local, gfeat], axis=-1), jnp.broadcast_to(m4, (b, m, k, 1)))
+        coords = jnp.broadcast_to(seed_xyz[:, :, None, :], x.shape[:-1] + (3,))
+        x = jnp.concatenate([x, coords], axis=-1)
+        keys = None if slot_mask is None else slot_mask.reshape(-1, k)
+        x = self.local_attn(x.reshape(-1, k, x.shape[-1]), key_mask=keys).reshape(x.shape)
+        x = mlp2(x, jnp.broadcast_to(m4, x.shape[:-1] + (1,)))
+        if slot_mask is not None:
+            x = jnp.where(slot_mask[..., None], x, -jnp.inf).max(axis=2)
+            return jnp.where(jnp.isfinite(x), x, 0.0)  # a seed without any real slot: 0
+        return x.max(axis=2)
 
     def __call__(self, features: jax.Array, points: jax.Array, point_mask: jax.Array | None = None, *,
                  targets: Mapping[str, jax.Array] | None = None, key: jax.Array | None = None) -> dict[str, Any]:
@@ -418,17 +461,8 @@ class EconomicHeads(nnx.Module):
         else:
             rot = template[view_index]
         out["rotation"] = rot
-        gidx, local = group_in_cylinders(seed_xyz, seed_mask, rot, radius=self.radius, hmin=self.hmin,
-                                         hmax=self.hmax, nsample=self.nsample)
-        out["group_index"] = gidx
-        gfeat = jax.vmap(lambda f, i: f[i])(feat, gidx)  # (B, M, K, C)
-        m4 = seed_mask[:, :, None, None]
-        x = self.mlp1(jnp.concatenate([local, gfeat], axis=-1), jnp.broadcast_to(m4, (b, self.num_seeds, self.nsample, 1)))
-        coords = jnp.broadcast_to(seed_xyz[:, :, None, :], x.shape[:-1] + (3,))
-        x = jnp.concatenate([x, coords], axis=-1)
-        x = self.local_attn(x.reshape(-1, self.nsample, x.shape[-1])).reshape(x.shape)
-        x = self.mlp2(x, jnp.broadcast_to(m4, x.shape[:-1] + (1,)))
-        x = x.max(axis=2)  # (B, M, 256)
+        x, extra = self.group_features(feat, seed_xyz, seed_mask, rot)  # (B, M, 256)
+        out.update(extra)
         tokens = jnp.stack([lin(x) for lin in self.head_in], axis=2)  # (B, M, 4, 64)
         tokens = self.global_attn(tokens.reshape(-1, 4, 64)).reshape(tokens.shape)
         out["angle_logits"] = self.angle_out(tokens[:, :, 0])

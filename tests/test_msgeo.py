@@ -1,0 +1,175 @@
+"""MSGeoGrasp's grouping (jaxgrasp.models.msgeo): scale attention vs numpy, geometric features of a
+plane and a sphere cap, padding and slot order, EconomicGrasp when both modules are off, and the
+parameter counts of the Table III rows against the paper's."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from jaxgrasp.models import EconomicHeads
+from jaxgrasp.models import msgeo as MG
+
+TOL = 1e-5
+
+
+def _heads(ms=True, geo=True, c=16, m=12, seed=0):
+    h = MG.MSGeoHeads(c, ms=ms, geo=geo, num_seeds=m, num_views=300, dropout=0.0, rngs=nnx.Rngs(seed))
+    h.eval()
+    return h
+
+
+def _seeds(b=2, m=12, c=16, seed=0):
+    """Seeds on a 4 x 3 grid of 8 mm pitch near z = 0.6 m (so several fall in each cylinder)."""
+    rng = np.random.default_rng(seed)
+    g = np.stack(np.meshgrid(np.arange(4), np.arange(3), indexing="ij"), -1).reshape(-1, 2)[:m] * 0.008
+    xyz = np.concatenate([g, np.full((m, 1), 0.6)], -1)[None].repeat(b, 0) + rng.normal(0, 1e-3, (b, m, 3))
+    feat = rng.normal(size=(b, m, c)).astype(np.float32)
+    # view frames: approach = +z (camera forward), i.e. columns (x_local = z_cam, y_local = x_cam, z = y_cam)
+    rot = np.broadcast_to(np.array([[0, 1, 0], [0, 0, 1], [1, 0, 0]], np.float32), (b, m, 3, 3)).copy()
+    mask = np.ones((b, m), bool)
+    mask[1, -2:] = False
+    return jnp.asarray(feat), jnp.asarray(xyz, jnp.float32), jnp.asarray(mask), jnp.asarray(rot)
+
+
+def test_scale_attention_weights_sum_to_one_and_match_numpy():
+    h = _heads()
+    rng = np.random.default_rng(1)
+    f = rng.normal(size=(3, 5, 4, 256)).astype(np.float32)
+    alpha, fused = MG.scale_fusion(jnp.asarray(f), h.scale_score)
+    w1, b1 = np.asarray(h.scale_score.l1.kernel[...]), np.asarray(h.scale_score.l1.bias[...])
+    w2, b2 = np.asarray(h.scale_score.l2.kernel[...]), np.asarray(h.scale_score.l2.bias[...])
+    s = (np.maximum(f @ w1 + b1, 0) @ w2 + b2)[..., 0].astype(np.float64)
+    a = np.exp(s - s.max(-1, keepdims=True))
+    a /= a.sum(-1, keepdims=True)
+    np.testing.assert_allclose(np.asarray(alpha), a, rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(alpha).sum(-1), 1.0, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(fused), np.einsum("...s,...sc->...c", a, f), rtol=1e-4, atol=1e-5)
+
+
+def _numpy_geometry(p, r):
+    q = p - p.mean(0)
+    cov = q.T @ q / len(p) + 1e-8 * np.eye(3)
+    lam, vec = np.linalg.eigh(cov)
+    n = vec[:, 0] * (-1 if vec[0, 0] > 0 else 1)
+    return n, lam[0] / lam.sum(), np.log1p(lam.sum() / r ** 2)
+
+
+def test_geometric_features_of_a_plane_and_a_sphere_cap():
+    rng = np.random.default_rng(2)
+    radii = MG.MS_RADII
+    # plane through the seed, tilted: normal n0 (view frame, n0_x < 0: facing the gripper)
+    n0 = np.array([-0.8, 0.36, 0.48])
+    n0 /= np.linalg.norm(n0)
+    u = np.cross(n0, [0, 0, 1.0])
+    u /= np.linalg.norm(u)
+    v = np.cross(n0, u)
+    rels, masks, want = [], [], []
+    for r, k in zip(radii, MG.MS_SAMPLES):
+        ab = rng.uniform(-0.7 * r, 0.7 * r, (k, 2))
+        p = ab[:, :1] * u + ab[:, 1:] * v
+        rels.append(jnp.asarray(p[None], jnp.float32))
+        masks.append(jnp.ones((1, k), bool))
+        want.append(np.concatenate([*_numpy_geometry(p, r)[:1], _numpy_geometry(p, r)[1:]], axis=None))
+    g = np.asarray(MG.geometric_features(rels, masks, radii))[0]
+    np.testing.assert_allclose(g[:3], n0, atol=1e-3)  # the plane normal, sign rule n_x <= 0
+    assert abs(g[3]) < 1e-4  # curvature of a plane ~ 0
+    np.testing.assert_allclose(g, np.mean(want, axis=0), rtol=1e-3, atol=1e-4)  # eq. 4-10, averaged
+    # sphere cap of radius R around the view axis: the normal at the cap's centre is radial
+    big = 0.2
+    rels, masks = [], []
+    for r, k in zip(radii, MG.MS_SAMPLES):
+        ab = rng.uniform(-0.7 * r, 0.7 * r, (k, 2))
+        x = big - np.sqrt(big ** 2 - (ab ** 2).sum(1))  # cap bulging towards -x (the gripper)
+        p = np.concatenate([x[:, None], ab], 1)
+        rels.append(jnp.asarray(p[None], jnp.float32))
+        masks.append(jnp.ones((1, k), bool))
+    g = np.asarray(MG.geometric_features(rels, masks, radii))[0]
+    np.testing.assert_allclose(g[:3], [-1.0, 0.0, 0.0], atol=2e-2)  # radial normal at the cap's apex
+    assert g[3] > 0  # curved: lambda1 > 0
+
+
+def test_padding_and_slot_order_do_not_change_outputs():
+    h = _heads()
+    feat, xyz, mask, rot = _seeds()
+    groups = MG.group_multi_scale(xyz, mask, rot, radii=MG.MS_RADII, nsamples=MG.MS_SAMPLES, hmin=-0.02, hmax=0.04)
+    counts = [np.asarray(s).sum(-1) for _, _, s in groups]
+    assert all((c < k).any() for c, k in zip(counts, MG.MS_SAMPLES))  # some padding at every scale
+    assert (counts[-1][np.asarray(mask)] > 1).all()  # the largest cylinder holds neighbours of every real seed
+    rng = np.random.default_rng(3)
+
+    def run(gs):
+        fs = [h.encode_group(m1, m2, feat, xyz, mask, i, rel / r, slot_mask=s)
+              for (i, rel, s), r, m1, m2 in zip(gs, MG.MS_RADII, h.mlp1, h.mlp2)]
+        _, x = MG.scale_fusion(jnp.stack(fs, 2), h.scale_score)
+        g = MG.geometric_features([rel for _, rel, _ in gs], [s for _, _, s in gs], MG.MS_RADII)
+        return np.asarray(x), np.asarray(g)
+
+    x0, g0 = run(groups)
+    # garbage in the padded slots (indices and coordinates)
+    garbage = []
+    for i, rel, s in groups:
+        gi = jnp.where(s, i, jnp.asarray(rng.integers(0, i.shape[1], i.shape), jnp.int32))
+        gr = jnp.where(s[..., None], rel, jnp.asarray(rng.normal(size=rel.shape), jnp.float32))
+        garbage.append((gi, gr, s))
+    x1, g1 = run(garbage)
+    np.testing.assert_allclose(x1, x0, rtol=TOL, atol=TOL)
+    np.testing.assert_allclose(g1, g0, rtol=TOL, atol=TOL)
+    # the same slots in another order (real and padded slots permuted together)
+    perm = []
+    for i, rel, s in groups:
+        p = rng.permutation(i.shape[-1])
+        perm.append((i[..., p], rel[..., p, :], s[..., p]))
+    x2, g2 = run(perm)
+    np.testing.assert_allclose(x2, x0, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(g2, g0, rtol=1e-4, atol=1e-5)
+    # the module end to end gives the same features, masked seeds zero geometry
+    x3, extra = h.group_features(feat, xyz, mask, rot)
+    assert extra["scale_alpha"].shape == (2, 12, 4)
+    np.testing.assert_allclose(np.asarray(extra["scale_alpha"]).sum(-1), 1.0, atol=1e-6)
+    assert np.all(np.asarray(extra["geometry"])[1, -2:] == 0) and x3.shape == (2, 12, 256)
+
+
+def test_both_modules_off_is_economicgrasp():
+    feat, xyz, mask, rot = _seeds()
+    a = MG.MSGeoHeads(16, ms=False, geo=False, num_seeds=12, dropout=0.0, rngs=nnx.Rngs(0))
+    b = EconomicHeads(16, num_seeds=12, dropout=0.0, rngs=nnx.Rngs(0))
+    a.eval()
+    b.eval()
+    xa, _ = a.group_features(feat, xyz, mask, rot)
+    xb, _ = b.group_features(feat, xyz, mask, rot)
+    np.testing.assert_array_equal(np.asarray(xa), np.asarray(xb))
+    count = lambda m: sum(x.size for x in jax.tree.leaves(nnx.state(m, nnx.Param)))  # noqa: E731
+    assert count(a) == count(b)
+    with pytest.raises(ValueError, match="radii and nsamples"):
+        MG.MSGeoHeads(16, radii=(0.01,), nsamples=(4, 8), rngs=nnx.Rngs(0))
+
+
+def test_parameter_counts_of_the_table_iii_rows():
+    """Full sizes: base = EconomicGrasp (15.76 M in the paper), +MS+Geo = 16.89 M (+7.18%); the
+    differences are the per-scale MLPs (3 more pairs), the scale score g and the 261 -> 256 projection."""
+    from jaxgrasp import config as config_lib
+    from jaxgrasp import train as T
+
+    def count(m):
+        return sum(x.size for x in jax.tree.leaves(nnx.state(m, nnx.Param)))
+
+    n = {}
+    for row in ("base", "ms", "geo", "msgeo"):
+        cfg = config_lib.load_config(f"{T.REPO}/configs/msgeograsp.py:{row}")
+        n[row] = count(T.build_model(cfg).heads)
+    c = 512
+    mlp1 = (3 + c) * 256 + 256 + 2 * 256 + 256 * 256 + 256 + 2 * 256  # Linear+BN, Linear+BN
+    mlp2 = 259 * 256 + 256 + 2 * 256 + 256 * 256 + 256 + 2 * 256
+    score = 256 * 256 + 256 + 256 + 1
+    proj = 261 * 256 + 256
+    assert n["ms"] - n["base"] == 3 * (mlp1 + mlp2) + score
+    assert n["geo"] - n["base"] == proj
+    assert n["msgeo"] - n["base"] == 3 * (mlp1 + mlp2) + score + proj
+    backbone = 14_646_816  # MinkUNet14D (tests/test_sparse_conv.py derives it from the layer list)
+    base, full = backbone + n["base"], backbone + n["msgeo"]
+    assert abs(base / 1e6 - 15.76) < 0.015 and abs(full / 1e6 - 16.89) < 0.015, (base, full)
+    assert abs(100 * (full / base - 1) - 7.18) < 0.05, (base, full)
