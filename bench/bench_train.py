@@ -18,6 +18,10 @@ training, < 30 ms a frame.
 
     python bench/bench_train.py [--config configs/economicgrasp.py[:small]] [--root ROOT] [--steps 20]
         [--small]   # CPU minutes: the small variant
+    python bench/bench_train.py --compare configs/msgeograsp.py:msgeo --backbones minkunet
+        # + MSGeoGrasp beside EconomicGrasp in the same run (the paper: +2.3% to +6.0% latency)
+
+``--compare SPEC`` adds the model of another config (same sizes expected) to every table.
 """
 
 from __future__ import annotations
@@ -54,6 +58,8 @@ def main():
     ap.add_argument("--steps", type=int, default=20, help="loader-fed steps timed")
     ap.add_argument("--repeats", type=int, default=10)
     ap.add_argument("--backbones", default="minkunet,pointnet2")
+    ap.add_argument("--compare", default=None, help="another config spec measured beside (e.g. "
+                                                     "configs/msgeograsp.py:msgeo)")
     a = ap.parse_args()
     spec = a.config or (T.CONFIG_FILE + (":small" if a.small else ":full"))
     base = config_lib.load_config(spec)
@@ -81,10 +87,16 @@ def main():
 
     cases = []
     detectors = {}
-    for kind in a.backbones.split(","):
-        c = config_lib.load_config(spec)
+    variants = [(spec, kind) for kind in a.backbones.split(",")]
+    if a.compare:
+        variants.append((a.compare, a.backbones.split(",")[0]))
+        print(f"| {a.compare.split('/')[-1]} | {variants[-1][1]} | "
+              f"{_count(T.build_model(config_lib.load_config(a.compare))):,} | |")
+    for vspec, kind in variants:
+        c = config_lib.load_config(vspec)
         c.data.root = root
         c.model.backbone = kind
+        kind = kind if vspec == spec else f"{c.model.name} {c.variant} {kind}"
         mesh = T.make_mesh(1)
         repl, split = T.shardings(mesh)
         _, state, step = T.init_train_state(c, mesh)
