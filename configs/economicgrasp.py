@@ -78,6 +78,7 @@ def get_config(variant: str = "") -> ml_collections.ConfigDict:
     c.train.keep_checkpoints = 3
     c.train.log_every = 10
     c.train.progress = True  # tqdm bar
+    c.train.tensorboard = True  # also write workdir/tensorboard when tensorboardX or torch is installed
     c.train.xla_opt_level = -1  # -1 = XLA default; 0 = ~3x faster compile, ~25% slower steps (CPU)
     c.train.num_devices = 0  # data parallel over this many local devices (0 = all); batch_size % it == 0
 

@@ -56,7 +56,9 @@ What a run does (``train_and_evaluate(config, workdir)``):
 
 Without arguments, ``python -m jaxgrasp.train`` runs ``configs/economicgrasp.py:demo``
 in ``workdir/train`` on the synthetic default (about 10 minutes on a 2-core CPU).
-TensorBoard is not written (metrics.jsonl only).
+TensorBoard: the same scalars (``train/<term>``, ``eval/<split>/<AP>``) go to
+``workdir/tensorboard`` when tensorboardX or PyTorch's writer is installed
+(``train.tensorboard``, default True); metrics.jsonl is always written.
 """
 
 from __future__ import annotations
@@ -103,12 +105,14 @@ DEFAULT_CONFIG = CONFIG_FILE + ":demo"
 """What ``python -m jaxgrasp.train`` runs without --config (about 10 minutes on a 2-core CPU)."""
 METRICS_NAME = "metrics.jsonl"
 CHECKPOINT_DIR = "checkpoints"
-_RESUME_MAY_CHANGE = ("train.num_steps", "train.epochs", "train.init_from", "train.checkpoint_every", "train.keep_checkpoints", "train.log_every",
-                      "train.progress", "train.num_devices", "data.workers", "data.prefetch", "eval.*", "detect.*")
+_RESUME_MAY_CHANGE = ("train.num_steps", "train.epochs", "train.init_from", "train.checkpoint_every",
+                      "train.keep_checkpoints", "train.log_every", "train.progress", "train.tensorboard", "train.num_devices", "data.workers", "data.prefetch",
+                      "eval.*", "detect.*")
 """Config fields a resumed run may change (bookkeeping, not what the run computes per step;
 ``section.*`` = every field of the section). ``train.num_steps`` changes the cosine schedule's
 length from the resumed step on; ``train.num_devices`` only the sharding of the same step."""
 EVAL_DIR = "eval"
+TENSORBOARD_DIR = "tensorboard"
 EVAL_LOG = "eval.jsonl"
 
 
@@ -566,6 +570,19 @@ def _check_resume_config(cfg: ml_collections.ConfigDict, path: pathlib.Path) -> 
                          + "); use a new --workdir, or only change " + ", ".join(_RESUME_MAY_CHANGE))
 
 
+def tensorboard_writer(logdir: pathlib.Path):
+    """A TensorBoard ``SummaryWriter`` (``add_scalar(tag, value, step)``, ``flush``, ``close``) from
+    ``tensorboardX`` or PyTorch's ``torch.utils.tensorboard`` when one is installed, else None
+    (jaxgrasp does not depend on either; metrics.jsonl is always written)."""
+    for mod in ("tensorboardX", "torch.utils.tensorboard"):
+        try:
+            m = __import__(mod, fromlist=["SummaryWriter"])
+        except ImportError:
+            continue
+        return m.SummaryWriter(str(logdir))
+    return None
+
+
 def load_model(config: ml_collections.ConfigDict, workdir: str | os.PathLike, step: int | None = None
                ) -> tuple[nnx.Module, int]:
     """The model of ``config`` with the parameters of ``workdir``'s checkpoint ``step``
@@ -794,6 +811,15 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     first_step_s = None
     first_logged: list = []
     mf = open(metrics_path, "a")
+    tb = tensorboard_writer(workdir / TENSORBOARD_DIR) if tc.get("tensorboard", True) else None
+
+    def log_eval(res):
+        if tb is not None and res is not None:
+            for split, ap in res["splits"].items():
+                for k, v in ap.items():
+                    tb.add_scalar(f"eval/{split}/{k}", float(v), int(res["step"]))
+            tb.flush()
+        return res
 
     def flush(pend):
         nonlocal last_line
@@ -814,6 +840,11 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
                 first_logged.append(True)
             mf.write(json.dumps(line) + "\n")
             mf.flush()
+            if tb is not None:
+                for k, v in line.items():
+                    if k != "step":
+                        tb.add_scalar(f"train/{k}", float(v), s)
+                tb.flush()
             last_line = line
             bar.set_postfix({k: f"{host[k]:.3g}" for k in ("loss", "view", "graspness", "angle") if k in host})
 
@@ -838,7 +869,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
                 if pending is not None:
                     flush(pending)
                     pending = None
-                evals.append(evaluator(graphdef, state, s + 1))
+                evals.append(log_eval(evaluator(graphdef, state, s + 1)))
                 ref[:] = [time.perf_counter(), s + 1]  # the rate leaves the evaluation out
         if pending is not None:
             flush(pending)
@@ -850,9 +881,11 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
                 evals.append(json.loads(done.read_text()))
                 print("evaluation at step " + str(final) + " (saved):\n" + _format_eval(evals[-1]), flush=True)
             else:
-                evals.append(evaluator(graphdef, state, final))
+                evals.append(log_eval(evaluator(graphdef, state, final)))
     finally:
         mf.close()
+        if tb is not None:
+            tb.close()
         bar.close()
         if it is not None:
             it.close()

@@ -509,3 +509,41 @@ def test_msgeograsp_two_stage_schedule(root, tmp_path):
     assert s2["step"] == 2 and np.isfinite(s2["metrics"]["loss"])
     with pytest.raises(ValueError, match="unknown variant"):
         config_lib.load_config(f"{REPO}/configs/msgeograsp.py:msgeo-huge")
+
+
+def test_tensorboard_scalars_when_a_writer_is_installed(root, tmp_path, monkeypatch):
+    """With a SummaryWriter importable (a recording stand-in for tensorboardX), every metrics.jsonl value
+    is written as train/<term> at its step and the evaluation's APs as eval/<split>/<AP>."""
+    import sys
+    import types
+
+    calls, events = [], []
+
+    class Writer:
+        def __init__(self, logdir):
+            calls.append(logdir)
+
+        def add_scalar(self, tag, value, step):
+            events.append((tag, float(value), int(step)))
+
+        def flush(self):
+            pass
+
+        def close(self):
+            calls.append("closed")
+
+    monkeypatch.setitem(sys.modules, "tensorboardX", types.SimpleNamespace(SummaryWriter=Writer))
+    cfg = _cfg(root, num_steps=4, checkpoint_every=4)
+    cfg.eval.enabled, cfg.eval.anns = True, (0,)
+    res = T.train_and_evaluate(cfg, tmp_path)
+    assert calls == [str(tmp_path / T.TENSORBOARD_DIR), "closed"]
+    lines = _losses(tmp_path)
+    for s, ln in lines.items():
+        for k, v in ln.items():
+            if k != "step":
+                assert (f"train/{k}", pytest.approx(v), s) in events, (k, s)
+    for k, v in res["eval"]["splits"]["seen"].items():
+        assert (f"eval/seen/{k}", pytest.approx(v), 4) in events
+    monkeypatch.setitem(sys.modules, "tensorboardX", None)  # not installed -> no writer
+    monkeypatch.setitem(sys.modules, "torch", None)
+    assert T.tensorboard_writer(tmp_path / "x") is None
