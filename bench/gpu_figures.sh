@@ -1,0 +1,33 @@
+#!/usr/bin/env bash
+# The GPU figures still to be recorded in bench/RESULTS.md (issues 5, 6, 8, 9), one command each,
+# in the order of their cost. Run on the GPU machine from the repo root; each step has its own time
+# limit so a slow one cannot take the others' time. Output: bench/gpu_figures_<date>/<step>.txt.
+#   bash bench/gpu_figures.sh [step ...]     # steps: eval train msgeo agreement (default: all)
+set -uo pipefail
+cd "$(dirname "$0")/.."
+export XLA_PYTHON_CLIENT_PREALLOCATE=false
+export JAXGRASP_CACHE="${JAXGRASP_CACHE:-/tmp/jaxgrasp_cache}"
+OUT="${OUT:-bench/gpu_figures_$(date +%F)}"
+mkdir -p "$OUT"
+ROOT="$JAXGRASP_CACHE/tiny"
+steps=("$@")
+[ ${#steps[@]} -eq 0 ] && steps=(eval train msgeo agreement)
+if [ ! -f "$ROOT/synth_summary.json" ]; then
+    timeout 300 python -m jaxgrasp.synth --config configs/synth.py:tiny --out "$ROOT" --workers "$(nproc)" \
+        > "$OUT/synth.txt" 2>&1 || echo "synth failed (see $OUT/synth.txt)"
+fi
+for s in "${steps[@]}"; do
+    case "$s" in
+        eval)  # issue 6: evaluation frames/s (target: a 90 x 256 split in < 5 min = 77 frames/s)
+            timeout 400 python bench/bench_eval.py --root "$ROOT" --make-dump baseline --score both ;;
+        train)  # issue 8: samples/s (> 50), latency per frame (< 30 ms), parameters
+            timeout 500 python bench/bench_train.py --root "$ROOT" ;;
+        msgeo)  # issue 9: latency of base vs MSGeoGrasp on the same card (paper: +2.3% to +6.0%)
+            timeout 500 python bench/bench_train.py --root "$ROOT" --backbones minkunet \
+                --compare configs/msgeograsp.py:msgeo ;;
+        agreement)  # issue 5: analytic vs MJX agreement on a larger sample
+            timeout 500 python bench/bench_validate.py --skip-speed --objects 0,12,24,40,64,80 --grasps 256 ;;
+        *) echo "unknown step $s"; continue ;;
+    esac > "$OUT/$s.txt" 2>&1
+    echo "$s: rc $? -> $OUT/$s.txt"
+done
