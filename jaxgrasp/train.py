@@ -905,13 +905,21 @@ def _format_eval(res: dict[str, Any]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """``python -m jaxgrasp.train``; returns the exit status (0 done, 2 bad input, 3 non-finite loss)."""
     parser = argparse.ArgumentParser(prog="python -m jaxgrasp.train", description=__doc__.split("\n\n")[0])
     parser.add_argument("--config", default=DEFAULT_CONFIG, help="configs/<name>.py[:variant]")
     parser.add_argument("--workdir", default="workdir/train", help="run folder (config, checkpoints, metrics)")
     parser.add_argument("overrides", nargs="*", help="config overrides, key=value")
     args = parser.parse_args(argv)
-    cfg = config_lib.apply_overrides(config_lib.load_config(args.config), args.overrides)
-    res = train_and_evaluate(cfg, args.workdir)
+    try:
+        cfg = config_lib.apply_overrides(config_lib.load_config(args.config), args.overrides)
+        res = train_and_evaluate(cfg, args.workdir)
+    except NonFiniteLossError as e:
+        print(f"jaxgrasp.train: stopped: {e}", file=sys.stderr)
+        return 3
+    except (ValueError, KeyError, TypeError, FileNotFoundError) as e:
+        print(f"jaxgrasp.train: error: {e}", file=sys.stderr)
+        return 2
     m = res["metrics"]
     print(f"jaxgrasp train: step {res['step']}" + (f" (resumed from {res['resumed_from']})" if res["resumed_from"] else "")
           + f", workdir {res['workdir']}")

@@ -234,6 +234,15 @@ def test_non_finite_loss_names_the_term(root, tmp_path, monkeypatch):
     T.check_finite({"loss": 1.0, "graspness": 0.5}, 7)
 
 
+def test_cli_bad_input_exits_2(root, tmp_path, capsys):
+    assert T.main(["--config", f"{CONFIG}:small", "--workdir", str(tmp_path), "train.nope=3"]) == 2
+    assert "no field 'train.nope'" in capsys.readouterr().err
+    assert T.main(["--config", f"{CONFIG}:huge", "--workdir", str(tmp_path)]) == 2
+    assert "unknown variant 'huge'" in capsys.readouterr().err
+    assert T.main(["--config", f"{CONFIG}:small", "--workdir", str(tmp_path), f"data.root={str(tmp_path)!r}"]) == 2
+    assert "is not a GraspNet-1Billion root" in capsys.readouterr().err
+
+
 def test_unknown_model_and_bad_fields(root, tmp_path):
     cfg = _cfg(root)
     cfg.model.name = "nope"
