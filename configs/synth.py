@@ -45,6 +45,8 @@ def get_config(variant: str = "") -> ml_collections.ConfigDict:
     c.sdf_padding = 0.1
     c.settle_attempts = 4  # new placement seeds for a scene that does not settle cleanly
     c.workers = 2  # scene processes (settle + render + write)
+    c.label_devices = "auto"  # grasp / collision labels: "workers" (in the scene processes, on their CPU),
+    #   "devices" (this process, one thread per local JAX device: GPUs), "auto" (devices on an accelerator)
     # dense grasp labels (grasp_label/, per object) and scene collision labels (collision_label/)
     c.labels = True
     c.label_spacing = 0.005  # m, grasp points on each surface (labels.surface_points voxel), ~GraspNet's density

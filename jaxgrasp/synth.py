@@ -392,6 +392,61 @@ def make_scene(root: str, plan: ScenePlan, cfg_dict: dict) -> dict[str, Any]:
             "noise_s": t_noise, "write_s": t_write, "wall_s": time.perf_counter() - t0}
 
 
+_NOT_IN_MANIFEST = ("workers", "label_devices")
+"""Config fields that choose where the work runs, not what is written: a root made with other
+values of them is the same dataset (and resumes)."""
+
+
+def _label_devices(cfg) -> list | None:
+    """The JAX devices the label tasks run on in this process (one thread each), or None = in the
+    worker processes (on their CPU). ``cfg.label_devices``: "workers", "devices" (every local
+    device: several GPUs, or the CPU devices of --xla_force_host_platform_device_count), "auto"
+    (devices when JAX's default backend is an accelerator)."""
+    mode = cfg.get("label_devices", "auto")
+    if mode not in ("auto", "workers", "devices"):
+        raise ValueError(f"synth config: label_devices must be 'auto', 'workers' or 'devices', got {mode!r}")
+    if mode == "workers" or not (cfg.labels or cfg.derived):
+        return None
+    import jax
+
+    if mode == "auto" and jax.default_backend() == "cpu":
+        return None
+    return list(jax.local_devices())
+
+
+class _DevicePool:
+    """Threads, one per JAX device; a task runs under ``jax.default_device`` of its thread's device
+    and its result dict gets ``"device"`` (the device's string)."""
+
+    def __init__(self, devices):
+        import queue
+        import threading
+
+        self._free: queue.Queue = queue.Queue()
+        for d in devices:
+            self._free.put(d)
+        self._local = threading.local()
+        self._ex = futures.ThreadPoolExecutor(len(devices), initializer=self._init,
+                                              thread_name_prefix="jaxgrasp-label-device")
+
+    def _init(self):
+        self._local.device = self._free.get()
+
+    def _call(self, fn, *args):
+        import jax
+
+        dev = self._local.device
+        with jax.default_device(dev):
+            out = fn(*args)
+        return {**out, "device": str(dev)}
+
+    def submit(self, fn, *args):
+        return self._ex.submit(self._call, fn, *args)
+
+    def shutdown(self):
+        self._ex.shutdown(wait=True, cancel_futures=True)
+
+
 def _worker_init() -> None:
     # Scene workers need no accelerator (C MuJoCo, Embree / open3d, numpy): keep their
     # JAX on the CPU so a dozen processes do not each take a GPU context and memory.
@@ -409,7 +464,8 @@ def run(cfg, out: str | os.PathLike, *, overwrite: bool = False, quiet: bool = F
     _check_config(cfg)
     t0 = time.perf_counter()
     # the manifest is what the data depends on: not the number of worker processes
-    manifest = {"generator": "jaxgrasp.synth", "config": {k: v for k, v in _cfg_dict(cfg).items() if k != "workers"}}
+    manifest = {"generator": "jaxgrasp.synth",
+                "config": {k: v for k, v in _cfg_dict(cfg).items() if k not in _NOT_IN_MANIFEST}}
     root = layout.prepare_root(out, manifest, overwrite=overwrite)
     plans = plan_scenes(cfg)
     used = sorted({i for p in plans for i in p.object_ids})
@@ -435,39 +491,60 @@ def run(cfg, out: str | os.PathLike, *, overwrite: bool = False, quiet: bool = F
     by_fn: dict[Any, list] = {make_model: [], make_scene: [], make_labels: [], make_collision_labels: [],
                               make_derived: []}
     t1 = time.perf_counter()
-    workers = min(cfg.workers, max(len(phase1), len(phase2), len(phase3)))
+    devices = _label_devices(cfg)
+    on_dev = (make_labels, make_collision_labels) if devices else ()
+    n_pool = max(len([t for t in ph if t[0] not in on_dev]) for ph in (phase1, phase2, phase3))
+    workers = min(cfg.workers, n_pool)
     bar = _progress(total=len(phase1) + len(phase2) + len(phase3), desc="models + scenes + labels", disable=quiet)
     times = []
+    pool = dpool = None
     try:
-        if workers <= 1:
-            for phase in (phase1, phase2, phase3):
-                for fn, arg in phase:
-                    by_fn[fn].append(fn(str(root), arg, cfg_d))
-                    bar.update(1)
-                times.append(time.perf_counter())
-        else:
+        if workers > 1:
             # spawn, not fork: a parent with JAX initialised must not be forked
-            ctx = multiprocessing.get_context("spawn")
-            with futures.ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init) as pool:
-                for phase in (phase1, phase2, phase3):
-                    jobs = {pool.submit(fn, str(root), arg, cfg_d): fn for fn, arg in phase}
-                    try:
-                        for job in futures.as_completed(jobs):
-                            by_fn[jobs[job]].append(job.result())
-                            bar.update(1)
-                    except BaseException:
-                        for j in jobs:
-                            j.cancel()
-                        raise
-                    times.append(time.perf_counter())
+            pool = futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
+                                               initializer=_worker_init)
+        if devices:
+            dpool = _DevicePool(devices)
+
+        def submit(fn, arg):
+            if fn in on_dev:
+                return dpool.submit(fn, str(root), arg, cfg_d)
+            if pool is not None:
+                return pool.submit(fn, str(root), arg, cfg_d)
+            done = futures.Future()  # no pool: run here, in order
+            try:
+                done.set_result(fn(str(root), arg, cfg_d))
+            except BaseException as e:  # noqa: BLE001 (re-raised by job.result())
+                done.set_exception(e)
+            return done
+
+        for phase in (phase1, phase2, phase3):
+            jobs = {}
+            try:
+                for fn, arg in phase:
+                    jobs[submit(fn, arg)] = fn
+                for job in futures.as_completed(jobs):
+                    by_fn[jobs[job]].append(job.result())
+                    bar.update(1)
+            except BaseException:
+                for j in jobs:
+                    j.cancel()
+                raise
+            times.append(time.perf_counter())
     finally:
         bar.close()
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
+        if dpool is not None:
+            dpool.shutdown()
     models, results = by_fn[make_model], by_fn[make_scene]
     labs, cols = by_fn[make_labels], by_fn[make_collision_labels]
     stats["labels_written"] = sum(m["written"] for m in labs)
     stats["labels_s_mean"] = (float(np.mean([m["seconds"] for m in labs if m["written"]]))
                               if stats["labels_written"] else None)
     stats["label_points_mean"] = float(np.mean([m["points"] for m in labs])) if labs else None
+    stats["label_devices"] = ({d: sum(1 for r in labs + cols if r.get("device") == d)
+                               for d in sorted({r["device"] for r in labs + cols})} if devices else None)
     stats["collision_labels_written"] = sum(c["written"] for c in cols)
     stats["collision_s_mean"] = (float(np.mean([c["seconds"] for c in cols if c["written"]]))
                                  if stats["collision_labels_written"] else None)

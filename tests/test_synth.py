@@ -178,6 +178,58 @@ def test_plans_deterministic_and_in_the_real_numbering():
     assert len({p.object_ids for p in plans}) > 150  # scenes differ
 
 
+_ON_DEVICES = r"""
+import json, sys
+import jax
+from jaxgrasp import config as config_lib, synth
+
+if __name__ == "__main__":  # the scene workers are spawned: they re-import this file
+    assert len(jax.local_devices()) == 4
+    cfg = config_lib.load_config(sys.argv[1] + ":tiny_clean")
+    cfg.scenes.train, cfg.scenes.test_seen, cfg.scenes.test_similar, cfg.scenes.test_novel = 1, 0, 0, 0
+    cfg.objects_per_scene, cfg.num_views, cfg.width, cfg.height = (3, 3), 1, 160, 90
+    cfg.cameras, cfg.workers, cfg.labels, cfg.derived, cfg.label_spacing = ("realsense",), 2, True, False, 0.04
+    cfg.label_devices = sys.argv[3]
+    s = synth.run(cfg, sys.argv[2], quiet=True)
+    print(json.dumps({"complete": s["complete"], "label_devices": s["label_devices"]}))
+"""
+
+
+def test_labels_spread_over_devices_equal_the_workers(tmp_path):
+    """label_devices="devices" with 4 (CPU) JAX devices: the object and collision labels run in this
+    process, one thread a device, spread over the devices, and the files equal the worker-made ones."""
+    import os
+    import subprocess
+    import sys
+
+    script = tmp_path / "on_devices.py"
+    script.write_text(_ON_DEVICES)
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4", "JAX_PLATFORMS": "cpu"}
+    res = {}
+    for mode in ("devices", "workers"):
+        r = subprocess.run([sys.executable, str(script), CONFIG, str(tmp_path / mode), mode], env=env,
+                           capture_output=True, text=True, timeout=600)
+        assert r.returncode == 0, r.stderr[-3000:]
+        res[mode] = json.loads(r.stdout.strip().splitlines()[-1])
+    assert res["devices"]["complete"] and res["workers"]["complete"]
+    assert res["workers"]["label_devices"] is None
+    used = res["devices"]["label_devices"]
+    assert sum(used.values()) == 4 and len(used) >= 2, used  # 3 objects + 1 scene over >= 2 devices
+    a, b = graspnet.GraspNetRoot(tmp_path / "devices"), graspnet.GraspNetRoot(tmp_path / "workers")
+    ids = [int(i) for i in a.object_ids(0)]
+    assert ids == [int(i) for i in b.object_ids(0)] and len(ids) == 3
+    for oid in ids:
+        la, lb = a.load_grasp_labels(oid), b.load_grasp_labels(oid)
+        for f in la._fields:
+            np.testing.assert_array_equal(getattr(la, f), getattr(lb, f), err_msg=f"{oid} {f}")
+    for x, y in zip(a.load_collision_labels(0), b.load_collision_labels(0)):
+        np.testing.assert_array_equal(x, y)
+    cfg = _cfg("tiny_clean")
+    cfg.label_devices = "gpus"
+    with pytest.raises(ValueError, match="label_devices"):
+        synth.run(cfg, tmp_path / "bad", quiet=True)
+
+
 def test_labels_stage(tmp_path):
     cfg = _cfg("tiny_clean", labels=True, label_spacing=0.04, objects_per_scene=(2, 2), num_views=1,
                cameras=("realsense",), derived=True)
