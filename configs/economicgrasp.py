@@ -98,6 +98,7 @@ def get_config(variant: str = "") -> ml_collections.ConfigDict:
     c.eval.ann_stride = 16  # every 16th frame of a scene (16 of 256)
     c.eval.anns = ()  # explicit frame ids instead of the stride
     c.eval.scorer = "mesh"  # jaxgrasp.evaluate --score: exact-mesh force closure, or "sdf" (the reference's)
+    c.eval.references = ("antipodal", "oracle")  # also evaluated on the same frames, once a run (the AP to beat / ceiling)
 
     if variant == "demo":
         c.data.num_points = 4096
@@ -130,4 +131,5 @@ def get_config(variant: str = "") -> ml_collections.ConfigDict:
         c.train.checkpoint_every = 20
         c.train.log_every = 5
         c.train.xla_opt_level = 0
+        c.eval.references = ()
     return c

@@ -52,7 +52,9 @@ What a run does (``train_and_evaluate(config, workdir)``):
   camera ``eval.camera``) into ``workdir/eval/step_%06d/dump``, which
   ``jaxgrasp.evaluate`` scores (``eval.scorer``): ``ap.json`` there, a line in
   ``workdir/eval.jsonl``, the AP table (AP, AP_0.8, AP_0.4 per split) printed.
-  A root without test scenes skips it with a note.
+  A root without test scenes skips it with a note. ``eval.references``
+  ("antipodal", "oracle") are evaluated on the same frames once a run and
+  printed beside it (the AP to beat, the labels' ceiling).
 
 Without arguments, ``python -m jaxgrasp.train`` runs ``configs/economicgrasp.py:demo``
 in ``workdir/train`` on the synthetic default (about 10 minutes on a 2-core CPU).
@@ -112,6 +114,8 @@ _RESUME_MAY_CHANGE = ("train.num_steps", "train.epochs", "train.init_from", "tra
 ``section.*`` = every field of the section). ``train.num_steps`` changes the cosine schedule's
 length from the resumed step on; ``train.num_devices`` only the sharding of the same step."""
 EVAL_DIR = "eval"
+REFERENCE_NAMES = {"antipodal": "the analytic antipodal baseline (python -m jaxgrasp.baseline)",
+                   "oracle": "the label oracle (python -m jaxgrasp.baseline --method oracle)"}
 TENSORBOARD_DIR = "tensorboard"
 EVAL_LOG = "eval.jsonl"
 
@@ -656,7 +660,7 @@ def init_from(graphdef: nnx.GraphDef, state: nnx.State, source: str | os.PathLik
 
 def _eval_cfg(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
     e = ml_collections.ConfigDict({"enabled": True, "every": 0, "camera": "realsense", "split": "all",
-                                   "ann_stride": 16, "anns": (), "scorer": "mesh"})
+                                   "ann_stride": 16, "anns": (), "scorer": "mesh", "references": ()})
     if "eval" in config:
         for k, v in config.eval.items():
             e[k] = v
@@ -725,9 +729,49 @@ class _Evaluator:
         with open(self.workdir / EVAL_LOG, "a") as f:
             f.write(json.dumps({"step": int(step), "splits": res["splits"], "frames": len(self.frames),
                                 "seconds": res["total_seconds"]}) + "\n")
+        refs = self.references()
+        if refs:
+            res["references"] = {k: v["splits"] for k, v in refs.items()}
+            (out / "ap.json").write_text(json.dumps(res, indent=2) + "\n")
         print(f"\nevaluation at step {step} ({len(self.frames)} frames of {self.ec.camera}, scorer "
               f"{self.ec.scorer}, {res['total_seconds']:.1f} s; {out / 'ap.json'}):\n" + format_table(res), flush=True)
+        for name, r in refs.items():
+            print(f"reference on the same frames: {REFERENCE_NAMES[name]}\n" + format_table(r), flush=True)
         return res
+
+    def references(self) -> dict[str, dict[str, Any]]:
+        """The ``eval.references`` detectors on the same frames ("antipodal": the analytic
+        baseline, ``jaxgrasp.baseline`` with its CLI's per-frame keys; "oracle": the frames'
+        label grasps), evaluated once per run folder (``workdir/eval/reference_<name>/ap.json``,
+        reused after)."""
+        from jaxgrasp import baseline as BL
+        from jaxgrasp.evaluate import evaluate
+        from jaxgrasp.grasp import save_dump
+
+        out = {}
+        for name in tuple(self.ec.get("references", ())):
+            if name not in REFERENCE_NAMES:
+                raise ValueError(f"eval.references: expected names from {sorted(REFERENCE_NAMES)}, got {name!r}")
+            d = self.workdir / EVAL_DIR / f"reference_{name}"
+            done = d / "ap.json"
+            if done.is_file():
+                out[name] = json.loads(done.read_text())
+                continue
+            cache = BL.SceneLabelCache()
+            key = jax.random.PRNGKey(0)
+            for s_, a in self.frames:
+                if name == "oracle":
+                    g = BL.oracle_grasps(self.root, s_, self.ec.camera, a, cache=cache)
+                else:
+                    pts, cmask = BL.frame_cloud(self.root.load_frame(s_, self.ec.camera, a, check=False))
+                    g = BL.antipodal_baseline(pts, key=jax.random.fold_in(jax.random.fold_in(key, s_), a),
+                                              contact_mask=cmask)
+                save_dump(d / "dump", s_, self.ec.camera, a, g)
+            r = evaluate(str(self.root.root), str(d / "dump"), self.ec.camera, self.ec.split, anns=self.anns,
+                         quiet=self.quiet, scorer=self.ec.scorer)
+            done.write_text(json.dumps(r, indent=2) + "\n")
+            out[name] = r
+        return out
 
 
 # --------------------------------------------------------------------------

@@ -556,3 +556,28 @@ def test_tensorboard_scalars_when_a_writer_is_installed(root, tmp_path, monkeypa
     monkeypatch.setitem(sys.modules, "tensorboardX", None)  # not installed -> no writer
     monkeypatch.setitem(sys.modules, "torch", None)
     assert T.tensorboard_writer(tmp_path / "x") is None
+
+
+def test_evaluation_references_equal_the_baseline_cli(reference_run, root, tmp_path, capsys):
+    """eval.references: the antipodal baseline and the oracle on the evaluation's frames give the APs
+    of python -m jaxgrasp.baseline + jaxgrasp.evaluate on those frames; computed once, then reused."""
+    from jaxgrasp import baseline as BL
+    from jaxgrasp import evaluate as EV
+
+    cfg = _cfg(root)
+    cfg.eval.enabled, cfg.eval.ann_stride, cfg.eval.references = True, 1, ("antipodal", "oracle")
+    ev = T._Evaluator(cfg, root, tmp_path, quiet=True)
+    refs = ev.references()
+    for name, method in (("antipodal", "antipodal"), ("oracle", "oracle")):
+        dump = tmp_path / f"cli_{method}"
+        assert BL.main(["--root", str(root), "--dump", str(dump), "--method", method, "--split", "seen",
+                        "--quiet"]) == 0
+        want = EV.evaluate(str(root), str(dump), "realsense", "all", anns=ev.anns, quiet=True)
+        assert refs[name]["splits"] == want["splits"], name
+    assert refs["oracle"]["splits"]["seen"]["AP"] > 0  # the labels hold force-closure grasps
+    before = (tmp_path / T.EVAL_DIR / "reference_oracle" / "ap.json").stat().st_mtime_ns
+    assert ev.references()["oracle"]["splits"] == refs["oracle"]["splits"]
+    assert (tmp_path / T.EVAL_DIR / "reference_oracle" / "ap.json").stat().st_mtime_ns == before  # reused
+    cfg.eval.references = ("nope",)
+    with pytest.raises(ValueError, match="eval.references"):
+        T._Evaluator(cfg, root, tmp_path / "x", quiet=True).references()
