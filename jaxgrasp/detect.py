@@ -219,23 +219,13 @@ def single_frame(rgb_path: str | os.PathLike, depth_path: str | os.PathLike, cam
     same size. Intrinsics: ``fx, fy, cx, cy`` in pixels, or the ``camera`` preset
     scaled to the image size.
     """
-    import cv2
-
     from jaxgrasp import camera as C
     from jaxgrasp.data import graspnet as G
 
     depth = C.read_depth_png(depth_path)
-    p = pathlib.Path(rgb_path)
-    if not p.is_file():
-        raise FileNotFoundError(f"detect: no colour image at {p}")
-    im = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
-    if im is None:
-        raise ValueError(f"detect: {p} is not a readable image (corrupt or not a PNG)")
-    if im.dtype != np.uint8 or im.ndim != 3 or im.shape[2] != 3:
-        raise ValueError(f"detect: {p}: expected an 8-bit 3-channel colour image, got dtype {im.dtype} with "
-                         f"shape {im.shape}")
-    if im.shape[:2] != depth.shape:
-        raise ValueError(f"detect: colour {im.shape[:2]} and depth {depth.shape} images differ in size")
+    rgb = G._read_rgb(pathlib.Path(rgb_path), "detect")
+    if rgb.shape[:2] != depth.shape:
+        raise ValueError(f"detect: colour {rgb.shape[:2]} and depth {depth.shape} images differ in size")
     h, w = depth.shape
     if intrinsics is None:
         intr = C.intrinsics_preset(camera, w, h)
@@ -248,7 +238,7 @@ def single_frame(rgb_path: str | os.PathLike, depth_path: str | os.PathLike, cam
     if not np.any(depth):
         raise ValueError(f"detect: {depth_path} has no valid depth (every pixel is 0)")
     eye = np.eye(4)
-    return G.Frame(scene_id=-1, camera=camera, ann_id=-1, rgb=np.ascontiguousarray(im[..., ::-1]), depth=depth,
+    return G.Frame(scene_id=-1, camera=camera, ann_id=-1, rgb=rgb, depth=depth,
                    label=np.zeros(depth.shape, np.uint8), intrinsics=intr, factor_depth=float(factor_depth),
                    object_ids=np.zeros((0,), np.int64), poses=np.zeros((0, 4, 4)), camera_pose=eye,
                    cam0_wrt_table=eye)

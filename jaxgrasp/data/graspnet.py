@@ -287,10 +287,11 @@ def _read_png(path: pathlib.Path, what: str) -> np.ndarray:
     return im
 
 
-def _read_rgb(path: pathlib.Path) -> np.ndarray:
-    im = _read_png(path, "load_frame (rgb)")
+def _read_rgb(path: pathlib.Path, where: str = "load_frame") -> np.ndarray:
+    """An 8-bit 3-channel colour PNG as (H, W, 3) uint8 RGB; errors name ``where``."""
+    im = _read_png(path, f"{where} (rgb)")
     if im.dtype != np.uint8 or im.ndim != 3 or im.shape[2] != 3:
-        raise ValueError(f"load_frame: {path}: expected an 8-bit 3-channel colour PNG, got dtype {im.dtype} with "
+        raise ValueError(f"{where}: {path}: expected an 8-bit 3-channel colour PNG, got dtype {im.dtype} with "
                          f"shape {im.shape}")
     return np.ascontiguousarray(im[..., ::-1])  # OpenCV reads BGR
 
