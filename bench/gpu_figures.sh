@@ -2,7 +2,8 @@
 # The GPU figures still to be recorded in bench/RESULTS.md (issues 5, 6, 8, 9), one command each,
 # in the order of their cost. Run on the GPU machine from the repo root; each step has its own time
 # limit so a slow one cannot take the others' time. Output: bench/gpu_figures_<date>/<step>.txt.
-#   bash bench/gpu_figures.sh [step ...]     # steps: eval train msgeo agreement (default: all)
+#   bash bench/gpu_figures.sh [step ...]     # steps: eval train msgeo agreement (default), medium econ
+# (medium / econ: the issue 8 training run, several calls of at most $LIMIT s each; each resumes)
 set -uo pipefail
 cd "$(dirname "$0")/.."
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
@@ -25,6 +26,16 @@ for s in "${steps[@]}"; do
         msgeo)  # issue 9: latency of base vs MSGeoGrasp on the same card (paper: +2.3% to +6.0%)
             timeout 500 python bench/bench_train.py --root "$ROOT" --backbones minkunet \
                 --compare configs/msgeograsp.py:msgeo ;;
+        medium)  # issue 8: the GPU training set (configs/synth.py:medium) into the cache (resumable)
+            timeout "${LIMIT:-560}" python -m jaxgrasp.synth --config configs/synth.py:medium \
+                --out "$JAXGRASP_CACHE/medium" --quiet ;;
+        econ)  # issue 8: EconomicGrasp on medium (resumes from its workdir; rerun until the AP table comes)
+            W="$JAXGRASP_CACHE/runs/econ-gpu"
+            timeout "${LIMIT:-560}" python -m jaxgrasp.train --config configs/economicgrasp.py:gpu --workdir "$W" \
+                ${ECON_ARGS:-}
+            cp "$W"/config.json "$W"/metrics.jsonl "$OUT"/ 2>/dev/null
+            cp "$W"/eval.jsonl "$OUT"/ 2>/dev/null
+            tail -2 "$W"/metrics.jsonl ;;
         agreement)  # issue 5: analytic vs MJX agreement on a larger sample
             timeout 500 python bench/bench_validate.py --skip-speed --objects 0,12,24,40,64,80 --grasps 256 ;;
         *) echo "unknown step $s"; continue ;;

@@ -13,6 +13,11 @@ Variants:
            on a 2-core CPU from nothing (the tiny synthetic set generated on first use,
            ~2 min; 600 steps at batch 2, ~5 min; evaluation of its test scenes, ~1 min):
            4096 points, 128 seeds, INIT_DIM 16, planes 16-32, 64 output channels.
+  gpu      the reference sizes trained on the GPU machine on configs/synth.py:medium (100
+           training scenes, 1,600 frames; generated into $JAXGRASP_CACHE on first use):
+           10 epochs at batch 4 (4,000 steps), 8 loader threads, evaluation of the 30 test
+           scenes' every 8th frame (8 a scene) beside the baseline and the oracle. Resumes
+           from its workdir: run it again after a time limit until it finishes.
   small    tiny capacities for a CPU smoke run: 2048 points, 64 seeds, a narrow backbone
            (INIT_DIM 8, planes 8-16, 32 output channels), batch 2, 40 steps, XLA
            optimisation level 0 (the compile dominates such a run).
@@ -25,9 +30,9 @@ import ml_collections
 
 
 def get_config(variant: str = "") -> ml_collections.ConfigDict:
-    if variant not in ("", "full", "demo", "small"):
-        raise ValueError(f"configs/economicgrasp.py: unknown variant {variant!r} (expected '', 'full', 'demo' or "
-                         "'small')")
+    if variant not in ("", "full", "gpu", "demo", "small"):
+        raise ValueError(f"configs/economicgrasp.py: unknown variant {variant!r} (expected '', 'full', 'gpu', 'demo' "
+                         "or 'small')")
     c = ml_collections.ConfigDict()
     c.variant = variant or "full"
     c.seed = 0  # model init, data order, per-step PRNG keys: everything follows from it
@@ -64,6 +69,8 @@ def get_config(variant: str = "") -> ml_collections.ConfigDict:
     c.model.num_views = 300
     c.model.graspness_threshold = 0.1
     c.model.dropout = 0.05
+    c.model.group_width = 256  # the grouped-feature encoder's width (mlp1 / local attention / mlp2)
+    c.model.match_radius = 0.005  # m: a seed is supervised when its nearest label point is closer (EconomicGrasp)
 
     c.train = ml_collections.ConfigDict()
     c.train.batch_size = 4
@@ -100,6 +107,16 @@ def get_config(variant: str = "") -> ml_collections.ConfigDict:
     c.eval.scorer = "mesh"  # jaxgrasp.evaluate --score: exact-mesh force closure, or "sdf" (the reference's)
     c.eval.references = ("antipodal", "oracle")  # also evaluated on the same frames, once a run (the AP to beat / ceiling)
 
+    if variant == "gpu":
+        c.data.synth_variant = "medium"
+        c.data.label_capacity = 4096  # medium's 1 cm label grid leaves ~2,000 label points near a frame's cloud
+        c.data.workers = 8
+        c.data.prefetch = 4
+        c.train.epochs = 10
+        c.train.checkpoint_every = 250
+        c.train.log_every = 50
+        c.train.progress = False  # a log line every log_every steps instead (logs of time-limited runs)
+        c.eval.ann_stride = 8  # 8 frames of each test scene's 64
     if variant == "demo":
         c.data.num_points = 4096
         c.data.label_capacity = 4096

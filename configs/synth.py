@@ -12,19 +12,29 @@ Variants:
   tiny   2 + 1 + 1 + 1 scenes of 2-3 objects, 256 views a camera at 320x180,
          SDFs of at most 2^19 nodes, coarse grasp labels (grasp points every
          LABEL_SPACING_TINY m): the CI / README quickstart set.
+  medium the GPU training set (configs/economicgrasp.py:gpu): all 100 training
+         scenes + 10 a test split (100-109, 130-139, 160-169) of 2-6 objects,
+         64 views a camera at 640x360, tiny's SDF size, grasp points every
+         LABEL_SPACING_MEDIUM m, derived labels on every 8th frame (1,600
+         training frames); one worker process a core. ~5 min on the 16-core
+         GPU machine.
   clean  (suffix, e.g. ``tiny_clean``): the same without depth noise.
 """
+
+import os
 
 import ml_collections
 
 LABEL_SPACING_TINY = 0.025
 """m: tiny's grasp-point spacing (coarse: the whole tiny set stays within minutes on 2 CPU cores)."""
+LABEL_SPACING_MEDIUM = 0.01
+"""m: medium's grasp-point spacing (its 130 scenes' labels within minutes on one GPU)."""
 
 
 def get_config(variant: str = "") -> ml_collections.ConfigDict:
     base, _, suffix = (variant or "full").partition("_")
-    if base not in ("full", "small", "tiny") or suffix not in ("", "clean"):
-        raise ValueError(f"configs/synth.py: unknown variant {variant!r} (expected full, small or tiny, "
+    if base not in ("full", "small", "medium", "tiny") or suffix not in ("", "clean"):
+        raise ValueError(f"configs/synth.py: unknown variant {variant!r} (expected full, small, medium or tiny, "
                          "optionally with the suffix _clean)")
     c = ml_collections.ConfigDict()
     c.variant = variant or "full"
@@ -66,6 +76,16 @@ def get_config(variant: str = "") -> ml_collections.ConfigDict:
         c.sdf_max_cells = 2 ** 19
         c.label_spacing = LABEL_SPACING_TINY
         c.derived_view_stride = 64  # 4 frames a camera
+    elif base == "medium":
+        c.scenes = ml_collections.ConfigDict({"train": 100, "test_seen": 10, "test_similar": 10, "test_novel": 10})
+        c.objects_per_scene = (2, 6)
+        c.all_models = False
+        c.num_views = 64  # jaxgrasp.evaluate reads the frames present (graspnetAPI's eval_scene wants 256)
+        c.width, c.height = 640, 360
+        c.sdf_max_cells = 2 ** 19
+        c.label_spacing = LABEL_SPACING_MEDIUM
+        c.derived_view_stride = 8  # 8 frames a camera
+        c.workers = max(2, os.cpu_count() or 1)
     if suffix == "clean":
         c.depth_noise = False
     return c

@@ -136,7 +136,7 @@ class EconomicGrasp(nnx.Module):
     Args:
       cfg: the ``model`` config (backbone; voxel_size, init_dim, planes, capacity
         (0 = the number of points) for minkunet; the ``pointnet2`` section for
-        pointnet2; feature_dim, num_seeds, num_views, graspness_threshold, dropout).
+        pointnet2; feature_dim, num_seeds, num_views, graspness_threshold, dropout, group_width, match_radius).
       rngs: nnx.Rngs with ``params`` and ``dropout`` streams.
     """
 
@@ -158,7 +158,9 @@ class EconomicGrasp(nnx.Module):
             raise ValueError(f"model.backbone: expected 'minkunet' or 'pointnet2', got {kind!r}")
         heads = heads or EconomicHeads
         self.heads = heads(int(cfg.feature_dim), num_seeds=int(cfg.num_seeds), num_views=int(cfg.num_views),
-                           graspness_threshold=float(cfg.graspness_threshold), dropout=float(cfg.dropout), rngs=rngs)
+                           graspness_threshold=float(cfg.graspness_threshold), dropout=float(cfg.dropout),
+                           group_width=int(cfg.get("group_width", 256)),
+                           match_radius=float(cfg.get("match_radius", 0.005)), rngs=rngs)
 
     def __call__(self, points: jax.Array, point_mask: jax.Array, *, targets: Mapping[str, jax.Array] | None = None,
                  key: jax.Array | None = None) -> dict[str, Any]:

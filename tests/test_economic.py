@@ -187,6 +187,27 @@ def test_assign_targets_matches_numpy():
     assert a["valid"].any() and not a["valid"].all()
 
 
+def test_heads_match_radius_sets_which_seeds_are_supervised():
+    """``EconomicHeads(match_radius=r)``: a seed is point-matched when its nearest label point is
+    closer than r (the reference's 5 mm by default; larger for a coarse label grid)."""
+    rng = np.random.default_rng(7)
+    b, n, c, m, l = 1, 96, 16, 32, 48
+    t = {k: jnp.asarray(v) for k, v in _tiny_targets(rng, b, l).items()}
+    f = jnp.asarray(rng.normal(size=(b, n, c)).astype(np.float32))
+    p = np.asarray(t["label_points"])[:, rng.integers(0, l, n)] + rng.normal(0, 0.01, (b, n, 3)).astype(np.float32)
+    got = {}
+    for r in (E.POINT_MATCH_RADIUS, 0.02):
+        model = E.EconomicHeads(c, num_seeds=m, match_radius=r, rngs=nnx.Rngs(0))
+        model.eval()
+        out = nnx.jit(lambda mo, f, p: mo(f, p, targets=t))(model, f, jnp.asarray(p))
+        seeds = np.asarray(out["seed_xyz"])[0][np.asarray(out["seed_mask"])[0]]
+        d = np.sqrt(((seeds[:, None] - np.asarray(t["label_points"])[0][None]) ** 2).sum(-1)).min(-1)
+        pv = np.asarray(out["assigned"]["point_valid"])[0][np.asarray(out["seed_mask"])[0]]
+        np.testing.assert_array_equal(pv, d < r)
+        got[r] = int(pv.sum())
+    assert got[0.02] > got[E.POINT_MATCH_RADIUS]
+
+
 def _loss_inputs(rng, b=2, n=30, m=8):
     out = {"objectness_logits": rng.normal(size=(b, n, 2)).astype(np.float32),
            "graspness": rng.normal(0, 1.5, (b, n)).astype(np.float32),

@@ -173,3 +173,28 @@ def test_parameter_counts_of_the_table_iii_rows():
     base, full = backbone + n["base"], backbone + n["msgeo"]
     assert abs(base / 1e6 - 15.76) < 0.015 and abs(full / 1e6 - 16.89) < 0.015, (base, full)
     assert abs(100 * (full / base - 1) - 7.18) < 0.05, (base, full)
+
+
+def test_group_width_sets_every_grouped_encoder_layer():
+    """``model.group_width`` W replaces EconomicGrasp's 256 in the grouped-feature encoder and in
+    every MSGeoGrasp addition: the Table III deltas follow the same formula with W for 256."""
+    from jaxgrasp import config as config_lib
+    from jaxgrasp import train as T
+
+    def count(m):
+        return sum(x.size for x in jax.tree.leaves(nnx.state(m, nnx.Param)))
+
+    w = 48
+    n = {}
+    for row in ("base", "msgeo"):
+        cfg = config_lib.load_config(f"{T.REPO}/configs/msgeograsp.py:{row}-small")
+        cfg.model.group_width = w
+        heads = T.build_model(cfg).heads
+        assert (heads.mlp1 if row == "base" else heads.mlp1[0]).layers[-1].out_features == w
+        n[row] = count(heads)
+    c = int(cfg.model.feature_dim)
+    mlp1 = (3 + c) * w + w + 2 * w + w * w + w + 2 * w
+    mlp2 = (w + 3) * w + w + 2 * w + w * w + w + 2 * w
+    score = w * w + w + w + 1
+    proj = (w + 5) * w + w
+    assert n["msgeo"] - n["base"] == 3 * (mlp1 + mlp2) + score + proj

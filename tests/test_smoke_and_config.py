@@ -36,6 +36,21 @@ def test_config_load_variants_and_overrides(tmp_path):
     assert saved["camera"] == "kinect" and saved["box_size"] == [0.04, 0.06, 0.05]
 
 
+def test_gpu_training_config_and_its_synthetic_set_agree():
+    """configs/economicgrasp.py:gpu trains on configs/synth.py:medium: the real training split's 100
+    scenes, derived labels (the targets) on the frames its docstrings count (1,600), 10 epochs at
+    batch 4 = 4,000 steps, and evaluation frames that exist in the set."""
+    import math
+
+    gpu = config_lib.load_config(str(REPO / "configs" / "economicgrasp.py") + ":gpu")
+    med = config_lib.load_config(str(REPO / "configs" / "synth.py") + ":" + gpu.data.synth_variant)
+    assert med.labels and med.derived and med.scenes.train == 100
+    frames = med.scenes.train * len(med.cameras) * math.ceil(med.num_views / med.derived_view_stride)
+    assert frames == 1600
+    assert math.ceil(gpu.train.epochs * frames / gpu.train.batch_size) == 4000
+    assert gpu.eval.ann_stride < med.num_views and gpu.eval.camera in med.cameras
+
+
 def test_smoke_small_end_to_end(tmp_path, capsys):
     assert smoke.main(["--config", SMOKE + ":small", "--workdir", str(tmp_path), "max_grasps=12"]) == 0
     out = capsys.readouterr().out

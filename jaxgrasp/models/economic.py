@@ -355,13 +355,19 @@ class EconomicHeads(nnx.Module):
     """EconomicGrasp after the backbone: graspable head, seeds, views, cylinder grouping, grasp head.
 
     Call ``model.train()`` / ``model.eval()`` for BatchNorm / dropout modes.
+    ``group_width`` W is the grouped-feature encoder's width (mlp1 / attention / mlp2; EconomicGrasp's
+    256, smaller for the CPU demo sizes). ``match_radius``: a seed is supervised when its nearest label
+    point is closer than this (m; EconomicGrasp's 5 mm, for labels as dense as GraspNet's; a coarser
+    label grid needs a larger one or few seeds are supervised).
     """
 
     def __init__(self, in_channels: int = 512, *, num_seeds: int = 1024, num_views: int = 300,
                  num_angles: int = 12, num_depths: int = 4, cylinder_radius: float = 0.05, hmin: float = -0.02,
                  hmax: float = 0.04, nsample: int = 16, graspness_threshold: float = 0.1, dropout: float = 0.05,
-                 rngs: nnx.Rngs):
+                 group_width: int = 256, match_radius: float = POINT_MATCH_RADIUS, rngs: nnx.Rngs):
         self.in_channels, self.num_seeds, self.num_views = in_channels, num_seeds, num_views
+        self.group_width = w = int(group_width)
+        self.match_radius = float(match_radius)
         self.num_angles, self.num_depths = num_angles, num_depths
         self.radius, self.hmin, self.hmax, self.nsample = cylinder_radius, hmin, hmax, nsample
         self.graspness_threshold = graspness_threshold
@@ -369,10 +375,10 @@ class EconomicHeads(nnx.Module):
         self.graspable = nnx.Linear(c, 3, rngs=rngs)
         self.view1 = nnx.Linear(c, c, rngs=rngs)
         self.view2 = nnx.Linear(c, num_views, rngs=rngs)
-        self.mlp1 = _SharedMLP((3 + c, 256, 256), rngs=rngs)
-        self.local_attn = _Attention(256 + 3, dropout, rngs=rngs)
-        self.mlp2 = _SharedMLP((256 + 3, 256, 256), rngs=rngs)
-        self.head_in = nnx.List([nnx.Linear(256, 64, rngs=rngs) for _ in range(4)])
+        self.mlp1 = _SharedMLP((3 + c, w, w), rngs=rngs)
+        self.local_attn = _Attention(w + 3, dropout, rngs=rngs)
+        self.mlp2 = _SharedMLP((w + 3, w, w), rngs=rngs)
+        self.head_in = nnx.List([nnx.Linear(w, 64, rngs=rngs) for _ in range(4)])
         self.global_attn = _Attention(64, dropout, rngs=rngs)
         self.angle_out = nnx.Linear(64, num_angles + 1, rngs=rngs)
         self.depth_out = nnx.Linear(64, num_depths + 1, rngs=rngs)
@@ -384,7 +390,7 @@ class EconomicHeads(nnx.Module):
                        ) -> tuple[jax.Array, dict[str, jax.Array]]:
         """Cylinder grouping among the seeds and the grouped-feature encoder (EconomicGrasp's
         ``Cylinder_Grouping_Global_Interaction``): feat (B, M, C) seed features, seed_xyz (B, M, 3)
-        camera frame m, seed_mask (B, M), rot (B, M, 3, 3) view frames -> ((B, M, 256) per-seed
+        camera frame m, seed_mask (B, M), rot (B, M, 3, 3) view frames -> ((B, M, W) per-seed
         features, {"group_index": (B, M, K)}). Subclasses (MSGeoGrasp) replace this step."""
         gidx, local = group_in_cylinders(seed_xyz, seed_mask, rot, radius=self.radius, hmin=self.hmin,
                                          hmax=self.hmax, nsample=self.nsample)
@@ -399,7 +405,7 @@ class EconomicHeads(nnx.Module):
         local (B, M, K, 3) normalised view-frame coords; slot_mask (B, M, K) bool or None.
         None = EconomicGrasp's behaviour (every slot counts; padded slots repeat the first
         hit, as the CUDA query pads); given = padded slots take no part (attention keys,
-        BatchNorm statistics, the max). Returns (B, M, 256).
+        BatchNorm statistics, the max). Returns (B, M, W), W = ``group_width``.
         """
         b, m, k = gidx.shape
         gfeat = jax.vmap(lambda f, i: f[i])(feat, gidx)  # (B, M, K, C)
@@ -455,13 +461,14 @@ class EconomicHeads(nnx.Module):
                "view_score": view_score, "view_index": view_index}
         template = self.template[...]
         if targets is not None:
-            assigned = assign_targets(seed_xyz, seed_mask, view_index, targets, template=template)
+            assigned = assign_targets(seed_xyz, seed_mask, view_index, targets, template=template,
+                                      radius=self.match_radius)
             out["assigned"] = assigned
             rot = lax.stop_gradient(assigned["rotation"])
         else:
             rot = template[view_index]
         out["rotation"] = rot
-        x, extra = self.group_features(feat, seed_xyz, seed_mask, rot)  # (B, M, 256)
+        x, extra = self.group_features(feat, seed_xyz, seed_mask, rot)  # (B, M, W)
         out.update(extra)
         tokens = jnp.stack([lin(x) for lin in self.head_in], axis=2)  # (B, M, 4, 64)
         tokens = self.global_attn(tokens.reshape(-1, 4, 64)).reshape(tokens.shape)

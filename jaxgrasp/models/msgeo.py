@@ -139,14 +139,15 @@ class MSGeoHeads(EconomicHeads):
         self.radii, self.nsamples, self.geo_eps = tuple(float(r) for r in radii), tuple(int(k) for k in nsamples), float(geo_eps)
         c = in_channels
         if self.ms:  # per-scale MLPs replace the single scale's
-            self.mlp1 = nnx.List([_SharedMLP((3 + c, 256, 256), rngs=rngs) for _ in self.radii])
-            self.mlp2 = nnx.List([_SharedMLP((256 + 3, 256, 256), rngs=rngs) for _ in self.radii])
-            self.scale_score = _ScaleScore(256, rngs=rngs)
+            w = self.group_width
+            self.mlp1 = nnx.List([_SharedMLP((3 + c, w, w), rngs=rngs) for _ in self.radii])
+            self.mlp2 = nnx.List([_SharedMLP((w + 3, w, w), rngs=rngs) for _ in self.radii])
+            self.scale_score = _ScaleScore(w, rngs=rngs)
         if self.geo:
-            self.geo_proj = nnx.Linear(256 + 5, 256, rngs=rngs)
+            self.geo_proj = nnx.Linear(self.group_width + 5, self.group_width, rngs=rngs)
 
     def group_features(self, feat, seed_xyz, seed_mask, rot):
-        """(B, M, 256) seed features from the multi-scale / geometric grouping; extras:
+        """(B, M, W) seed features from the multi-scale / geometric grouping; extras:
         group_index (the largest scale's, or the base cylinder's), scale_alpha (B, M, S)
         with ms, geometry (B, M, 5) with geo."""
         extra = {}
