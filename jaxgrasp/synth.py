@@ -447,10 +447,22 @@ class _DevicePool:
         self._ex.shutdown(wait=True, cancel_futures=True)
 
 
-def _worker_init() -> None:
+def _worker_init(parent: int | None = None) -> None:
     # Scene workers need no accelerator (C MuJoCo, Embree / open3d, numpy): keep their
     # JAX on the CPU so a dozen processes do not each take a GPU context and memory.
     os.environ.setdefault("JAX_PLATFORMS", "cpu")
+    if parent is not None:  # a killed parent (SIGKILL, `timeout`) must not leave workers running on
+        import threading
+
+        threading.Thread(target=_exit_with_parent, args=(parent,), daemon=True).start()
+
+
+def _exit_with_parent(parent: int, every: float = 1.0) -> None:
+    """Worker watchdog: end this process (mid-task; every file is written atomically, so a
+    resumed run redoes the task) once its parent ``parent`` is gone (re-parented)."""
+    while os.getppid() == parent:
+        time.sleep(every)
+    os._exit(3)
 
 
 def _cfg_dict(cfg) -> dict:
@@ -502,7 +514,7 @@ def run(cfg, out: str | os.PathLike, *, overwrite: bool = False, quiet: bool = F
         if workers > 1:
             # spawn, not fork: a parent with JAX initialised must not be forked
             pool = futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
-                                               initializer=_worker_init)
+                                               initializer=_worker_init, initargs=(os.getpid(),))
         if devices:
             dpool = _DevicePool(devices)
 

@@ -4,6 +4,7 @@ checked against the meshes posed by its own annotations; resume; clear errors.""
 from __future__ import annotations
 
 import json
+import os
 import pathlib
 
 import numpy as np
@@ -270,3 +271,56 @@ def test_labels_stage(tmp_path):
     s = synth.run(cfg, out, quiet=True)
     assert s["labels_written"] == 0 and s["collision_labels_written"] == 0 and s["complete"]
     assert s["derived_frames_written"] == 0
+
+
+def test_scene_workers_exit_when_their_parent_is_killed(tmp_path):
+    """A killed ``jaxgrasp.synth`` (SIGKILL, a `timeout`) must not leave its scene worker processes
+    running: each worker's watchdog (``_worker_init(parent)``) ends it once it is re-parented."""
+    import signal
+    import subprocess
+    import sys
+    import textwrap
+    import time as _time
+
+    pidfile = tmp_path / "worker.pid"
+    script = textwrap.dedent(f"""
+        import multiprocessing, time
+        from concurrent import futures
+        import os
+        from jaxgrasp import synth
+
+        def task():
+            open({str(pidfile)!r}, "w").write(str(os.getpid()))
+            time.sleep(120)
+
+        if __name__ == "__main__":
+            pool = futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
+                                               initializer=synth._worker_init, initargs=(os.getpid(),))
+            pool.submit(task)
+            time.sleep(120)
+    """)
+    (tmp_path / "parent.py").write_text(script)
+    parent = subprocess.Popen([sys.executable, str(tmp_path / "parent.py")], cwd=tmp_path)
+    try:
+        deadline = _time.time() + 120
+        while not (pidfile.is_file() and pidfile.read_text()) and _time.time() < deadline:
+            _time.sleep(0.2)
+        worker = int(pidfile.read_text())
+        os.kill(worker, 0)  # it runs
+    finally:
+        parent.send_signal(signal.SIGKILL)
+        parent.wait()
+    def running(pid):  # a zombie (ended, not reaped by a container's init) counts as ended
+        try:
+            return pathlib.Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+        except (FileNotFoundError, ProcessLookupError):
+            return False
+
+    deadline = _time.time() + 10
+    alive = running(worker)
+    while alive and _time.time() < deadline:
+        _time.sleep(0.2)
+        alive = running(worker)
+    if alive:
+        os.kill(worker, signal.SIGKILL)
+    assert not alive, "the scene worker outlived its killed parent by 10 s"
