@@ -376,6 +376,19 @@ def write_object_labels(root: str | os.PathLike, object_id: int, labels: dict[st
     return path
 
 
+def _rotations(approach: np.ndarray, angle: np.ndarray) -> np.ndarray:
+    """(G, 3), (G,) -> (G, 3, 3) float64 ``approach_to_rotation``, on inputs padded to a power of
+    two (>= 64): its eager JAX ops are compiled once per padded size, not once per G (a frame's
+    grasp count; per-G compiles took ~3 s a frame of the derived labels)."""
+    g = len(approach)
+    cap = max(64, 1 << max(0, g - 1).bit_length())
+    a = np.zeros((cap, 3), np.float32)
+    a[:, 0] = 1.0
+    th = np.zeros(cap, np.float32)
+    a[:g], th[:g] = approach, angle
+    return np.asarray(approach_to_rotation(a, th), np.float64)[:g]
+
+
 def labels_to_grasps(labels: dict[str, np.ndarray], mu_threshold: float = 0.4, *, collision: Any = None,
                      object_id: int = -1, pose: Any = None, height: float = GRIPPER.height,
                      num_views: int = NUM_VIEWS, view_ids: Any = None) -> np.ndarray:
@@ -404,7 +417,7 @@ def labels_to_grasps(labels: dict[str, np.ndarray], mu_threshold: float = 0.4, *
     if len(views) != sc.shape[1]:
         raise ValueError(f"{where}: labels have {sc.shape[1]} views, got {len(views)} "
                          f"({'the lattice: pass view_ids' if view_ids is None else 'view_ids'})")
-    r = np.asarray(approach_to_rotation(-views[vi], off[mask][:, 0]), np.float64)
+    r = _rotations(-views[vi], off[mask][:, 0])
     t = pts[pi].astype(np.float64)
     if pose is not None:
         pose = np.asarray(pose, np.float64)
