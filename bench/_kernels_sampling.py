@@ -8,10 +8,14 @@ Group (paper size B=4 clouds, N=20,000 points, M=1,024 samples):
 Group (GPU only, skipped elsewhere), same sizes:
   FPS Pallas        jaxgrasp farthest_point_sample (jnp, jit) | the Pallas
                     Triton kernel (sampling_pallas) with its default
-                    parameters | with square="asm". With JAXGRASP_FPS_SWEEP=1
-                    also a sweep of kernel parameters (num_warps, block,
-                    reg_chunks, coord_chunks); a sweep point that fails to
-                    compile is reported and skipped.
+                    parameters | with square="asm" | with prune=True (the
+                    spatially pruned kernel: Morton-sorted chunks, only the
+                    chunks the last pick can change are swept). With
+                    JAXGRASP_FPS_SWEEP=1 also a sweep of kernel parameters
+                    (num_warps, block, reg_chunks, coord_chunks; pruned:
+                    block 512/1024/2048 x num_warps 4/8/16, square max/asm);
+                    a sweep point that fails to compile is reported and
+                    skipped.
 
 Checks: jaxgrasp indices equal the numpy loop's exactly (same float32
 arithmetic and tie rule); every Pallas variant equals the jnp op and the
@@ -104,7 +108,7 @@ def cases(small: bool = False) -> list[Case]:
 
 
 # (name, kernel keyword arguments); the first is the default configuration.
-_PALLAS_CONFIGS = [("default", {}), ("square=asm", {"square": "asm"})]
+_PALLAS_CONFIGS = [("default", {}), ("square=asm", {"square": "asm"}), ("prune", {"prune": True})]
 _PALLAS_SWEEP = [
     ("num_warps=16", {"num_warps": 16}),
     ("num_warps=32", {"num_warps": 32}),
@@ -118,6 +122,12 @@ _PALLAS_SWEEP = [
     ("reg_chunks=0 (all in memory)", {"reg_chunks": 0}),
     ("num_warps=16 square=asm", {"num_warps": 16, "square": "asm"}),
     ("coord_chunks=2 square=asm", {"coord_chunks": 2, "square": "asm"}),
+    # the spatially pruned kernel (prune=True): chunk size x warps, square max / asm
+    *[(f"prune block={c} num_warps={w}", {"prune": True, "block": c, "num_warps": w})
+      for c in (512, 1024, 2048) for w in (4, 8, 16) if (c, w) != (1024, 8)],
+    *[(f"prune block={c} num_warps={w} square=asm", {"prune": True, "block": c, "num_warps": w, "square": "asm"})
+      for c, w in ((512, 8), (1024, 8), (2048, 8), (1024, 16), (2048, 16))],
+    ("prune coord_chunks=0", {"prune": True, "coord_chunks": 0}),
 ]
 
 
@@ -142,7 +152,7 @@ def _pallas_cases(pts: np.ndarray, ref: np.ndarray, m: int) -> list[Case]:
         fn = jax.jit(functools.partial(sampling_pallas.farthest_point_sample_pallas, num_samples=m, **kw))
         p = {**defaults, **kw}
         lay = sampling_pallas._layout(n, p["block"], p["num_warps"], p["reg_chunks"], p["coord_chunks"],
-                                      p["num_stages"], p["square"], False)
+                                      p["num_stages"], p["square"], False, p.get("prune", False))
         try:
             idx, count = (np.asarray(a) for a in fn(pj))
         except Exception as e:  # a sweep point Triton cannot compile: report, go on
@@ -152,7 +162,7 @@ def _pallas_cases(pts: np.ndarray, ref: np.ndarray, m: int) -> list[Case]:
         same_r = int((idx == ref).all(1).sum())
         ok = same_j == b and same_r == b and (count == j_count).all()
         print(f"check FPS Pallas {name} [C={lay.c} chunks={lay.n_chunks} reg={lay.n_reg} coord={lay.n_coord} "
-              f"warps={lay.num_warps}]: identical index rows vs jnp {same_j}/{b}, vs numpy {same_r}/{b}, "
+              f"warps={lay.num_warps}{' pruned' if lay.prune else ''}]: identical index rows vs jnp {same_j}/{b}, vs numpy {same_r}/{b}, "
               f"counts {'equal' if (count == j_count).all() else 'DIFFER'} ({'OK' if ok else 'MISMATCH'})")
         if not ok:  # reported above; a mismatching variant is not timed
             continue
