@@ -289,6 +289,43 @@ def test_overfit_tiny_batch_loss_decreases():
     assert losses[-1] < 0.5 * losses[0], losses
 
 
+@pytest.mark.parametrize("heads", ["economic", "msgeo"])
+def test_batch_without_any_seed_gives_finite_gradients_and_keeps_running_stats(heads):
+    """Early in training nothing may be graspable in a whole batch (0 seeds). The loss is then
+    the per-point terms only, every gradient is finite (no 0 / 0 in the masked BatchNorm
+    statistics of the grouped-feature MLPs) and their running statistics stay as they were."""
+    from jaxgrasp.models import msgeo as MG
+
+    rng = np.random.default_rng(8)
+    b, n, c, m, l = 2, 64, 16, 8, 32
+    cls = E.EconomicHeads if heads == "economic" else MG.MSGeoHeads
+    model = cls(c, num_seeds=m, rngs=nnx.Rngs(2))
+    model.train()
+    model.graspable.bias[...] = jnp.asarray([2.0, -2.0, -5.0])  # background, graspness < 0.1: no seed
+    t = {k: jnp.asarray(v) for k, v in _tiny_targets(rng, b, l).items()}
+    pts = jnp.asarray(np.asarray(t["label_points"])[:, rng.integers(0, l, n)])
+    feats = jnp.asarray(rng.normal(size=(b, n, c)).astype(np.float32))
+    tg = {"objectness": jnp.ones((b, n), jnp.int32), "graspness": jnp.full((b, n), 0.5)}
+    before = {jax.tree_util.keystr(p): np.asarray(v) for p, v in
+              jax.tree_util.tree_leaves_with_path(nnx.state(model, nnx.BatchStat))}
+
+    def lf(model):
+        out = model(feats, pts, targets=t, key=jax.random.key(0))
+        return E.economic_loss(out, tg)[0], out
+
+    (loss, out), grads = nnx.jit(lambda mo: nnx.value_and_grad(lf, has_aux=True)(mo))(model)
+    assert int(np.asarray(out["seed_count"]).sum()) == 0
+    assert np.isfinite(float(loss))
+    for p, g in jax.tree_util.tree_leaves_with_path(nnx.state(grads)):
+        assert np.all(np.isfinite(np.asarray(g))), jax.tree_util.keystr(p)
+    after = {jax.tree_util.keystr(p): np.asarray(v) for p, v in
+             jax.tree_util.tree_leaves_with_path(nnx.state(model, nnx.BatchStat))}
+    grouped = [k for k in before if "mlp" in k]
+    assert grouped
+    for k in grouped:
+        np.testing.assert_array_equal(after[k], before[k], err_msg=k)
+
+
 def test_postprocess_at_most_k_valid():
     rng = np.random.default_rng(7)
     g_n, k = 40, 8

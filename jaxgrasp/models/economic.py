@@ -321,15 +321,27 @@ def postprocess(grasps: Grasps, cloud: jax.Array, cloud_mask: jax.Array | None =
 
 
 class _SharedMLP(nnx.Module):
-    """Per-element Linear + BatchNorm (masked statistics) + ReLU, layer by layer."""
+    """Per-element Linear + BatchNorm (masked statistics) + ReLU, layer by layer.
+
+    A mask without any True entry (a batch with no seed at all: nothing graspable yet) would
+    make the masked statistics 0 / 0: NaN in the masked outputs and, through them, NaN
+    gradients and running statistics. Then the statistics are taken over every element
+    instead (finite; the outputs are masked downstream) and the running statistics are
+    left as they were.
+    """
 
     def __init__(self, dims: tuple[int, ...], *, rngs: nnx.Rngs):
         self.layers = nnx.List([nnx.Linear(a, b, rngs=rngs) for a, b in zip(dims[:-1], dims[1:])])
         self.norms = nnx.List([nnx.BatchNorm(b, momentum=0.9, epsilon=1e-5, rngs=rngs) for b in dims[1:]])
 
     def __call__(self, x, mask):
+        some = jnp.any(mask)
+        mask = mask | ~some
         for lin, bn in zip(self.layers, self.norms):
+            old = (bn.mean[...], bn.var[...])
             x = jax.nn.relu(bn(lin(x), mask=mask))
+            bn.mean[...] = jnp.where(some, bn.mean[...], old[0])
+            bn.var[...] = jnp.where(some, bn.var[...], old[1])
         return x
 
 
