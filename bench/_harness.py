@@ -18,6 +18,7 @@ import dataclasses
 import datetime
 import platform
 import statistics
+import sys
 import time
 from typing import Any, Callable, Sequence
 
@@ -69,19 +70,26 @@ def device_description() -> str:
 
 
 def run_cases(cases: Sequence[Case], repeats: int = 20, title: str = "") -> list[Result]:
+    """Time every case; each row is printed (flushed) as soon as it is measured, so a run cut
+    short by a time limit keeps its figures, and the whole table again at the end."""
     results: list[Result] = []
     baseline: dict[str, float] = {}
     for case in cases:
         try:
             first, med = time_case(case, repeats=repeats)
         except Exception as e:  # one failing implementation must not lose the others' figures
-            print(f"FAILED {case.group} / {case.impl}: {type(e).__name__}: {str(e)[:300]}")
+            print(f"FAILED {case.group} / {case.impl}: {type(e).__name__}: {str(e)[:300]}", flush=True)
             baseline.setdefault(case.group, float("nan"))  # a failed baseline: no ratios in its group
             continue
         baseline.setdefault(case.group, med)
         results.append(Result(case.group, case.impl, first, med, case.items / med, baseline[case.group] / med))
+        print("row " + _row(results[-1]), flush=True)
     print_table(results, title=title)
     return results
+
+
+def _row(r: Result) -> str:
+    return f"| {r.group} | {r.impl} | {r.compile_s:.3f} | {r.median_s * 1e3:.3f} | {r.items_per_s:.3g} | {r.ratio:.2f} |"
 
 
 def print_table(results: Sequence[Result], title: str = "") -> None:
@@ -89,7 +97,8 @@ def print_table(results: Sequence[Result], title: str = "") -> None:
     print("| case | impl | first timed call s | median ms | items/s | ratio vs baseline |")
     print("|---|---|---:|---:|---:|---:|")
     for r in results:
-        print(f"| {r.group} | {r.impl} | {r.compile_s:.3f} | {r.median_s * 1e3:.3f} | {r.items_per_s:.3g} | {r.ratio:.2f} |")
+        print(_row(r))
+    sys.stdout.flush()
 
 
 def max_abs_diff(a: Any, b: Any) -> float:
