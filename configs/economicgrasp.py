@@ -1,6 +1,6 @@
 """EconomicGrasp training: ``python -m jaxgrasp.train``.
 
-    python -m jaxgrasp.train                                                                      # = :demo, workdir/train
+    python -m jaxgrasp.train --config configs/economicgrasp.py:demo --workdir runs/econ_demo    # ~8 min on a CPU
     python -m jaxgrasp.train --config configs/economicgrasp.py --workdir runs/econ               # reference sizes
     python -m jaxgrasp.train --config configs/economicgrasp.py:small --workdir /tmp/econ_small   # ~1 min on a CPU
     python -m jaxgrasp.train --config configs/economicgrasp.py:small --workdir W data.root=/data/graspnet train.num_steps=50
@@ -9,7 +9,8 @@ Variants:
   ''/full  EconomicGrasp's reference sizes: MinkUNet14D (INIT_DIM 32, PLANES 32 64 128 256
            192 192 192 192, 512 output channels, 0.005 m voxels), 20,000 points, 1024
            seeds, Adam 1e-3 with cosine decay, batch 4.
-  demo     what ``python -m jaxgrasp.train`` runs without arguments: about 10 minutes
+  demo     the CPU demo sizes (``python -m jaxgrasp.train`` without arguments runs
+           MSGeoGrasp's, configs/msgeograsp.py:msgeo-demo, built on these): about 10 minutes
            on a 2-core CPU from nothing (the tiny synthetic set generated on first use,
            ~2 min; 600 steps at batch 2, ~5 min; evaluation of its test scenes, ~1 min):
            4096 points, 128 seeds, INIT_DIM 16, planes 16-32, 64 output channels.

@@ -8,7 +8,9 @@ Variant = ``<row>[-<size>]``:
         geo    + geometric feature enhancement (III-C) alone
         msgeo  + both: MSGeoGrasp (default)
   size  full (default; the reference sizes of configs/economicgrasp.py), demo (the CPU
-        demo sizes: ~10 min on 2 cores), small (a CPU smoke run of a minute)
+        demo sizes, encoders 128 wide, 500 steps: ~10 min on 2 cores; ``msgeo-demo`` is
+        what ``python -m jaxgrasp.train`` runs without arguments), small (a CPU smoke run
+        of a minute)
 
 The paper's two-stage schedule (IV-A c): the MS model first (batch 4, lr 1e-3, cosine,
 10 epochs), then the Geo module fine-tuned from it (batch 2, lr 3e-4, 8 epochs). Here::
@@ -48,6 +50,9 @@ def get_config(variant: str = "") -> ml_collections.ConfigDict:
     c.model.ms, c.model.geo = ROWS[row]
     c.model.ms_radii = (0.0125, 0.025, 0.0375, 0.05)  # m, III-B
     c.model.ms_samples = (16, 24, 24, 32)
+    if size == "demo":  # python -m jaxgrasp.train without arguments runs msgeo-demo: ~10 min on 2 CPU cores
+        c.model.group_width = 128  # the four scales' encoders at 256 wide train ~2x slower on the CPU
+        c.train.num_steps = 500
     if size == "full":
         if row == "msgeo":  # stage 2: the Geo module fine-tuned from a stage-1 (ms) run
             c.train.batch_size, c.train.learning_rate, c.train.epochs = 2, 3e-4, 8

@@ -4,7 +4,7 @@ Usage::
 
     python -m jaxgrasp.train --config configs/economicgrasp.py[:variant] --workdir DIR [key=value ...]
     python -m jaxgrasp.train --config configs/economicgrasp.py:small --workdir /tmp/econ   # ~1 min on a CPU
-    python -m jaxgrasp.train                      # configs/economicgrasp.py:demo in workdir/train, ~10 min CPU
+    python -m jaxgrasp.train                      # configs/msgeograsp.py:msgeo-demo in workdir/train, ~10 min CPU
 
 What a run does (``train_and_evaluate(config, workdir)``):
 
@@ -56,8 +56,9 @@ What a run does (``train_and_evaluate(config, workdir)``):
   ("antipodal", "oracle") are evaluated on the same frames once a run and
   printed beside it (the AP to beat, the labels' ceiling).
 
-Without arguments, ``python -m jaxgrasp.train`` runs ``configs/economicgrasp.py:demo``
-in ``workdir/train`` on the synthetic default (about 10 minutes on a 2-core CPU).
+Without arguments, ``python -m jaxgrasp.train`` runs ``configs/msgeograsp.py:msgeo-demo``
+(MSGeoGrasp at the CPU demo sizes) in ``workdir/train`` on the synthetic default (about 10
+minutes on a 2-core CPU).
 TensorBoard: the same scalars (``train/<term>``, ``eval/<split>/<AP>``) go to
 ``workdir/tensorboard`` when tensorboardX or PyTorch's writer is installed
 (``train.tensorboard``, default True); metrics.jsonl is always written.
@@ -103,7 +104,7 @@ __all__ = [
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 CONFIG_FILE = str(REPO / "configs" / "economicgrasp.py")
-DEFAULT_CONFIG = CONFIG_FILE + ":demo"
+DEFAULT_CONFIG = str(REPO / "configs" / "msgeograsp.py") + ":msgeo-demo"
 """What ``python -m jaxgrasp.train`` runs without --config (about 10 minutes on a 2-core CPU)."""
 METRICS_NAME = "metrics.jsonl"
 CHECKPOINT_DIR = "checkpoints"

@@ -198,3 +198,13 @@ def test_group_width_sets_every_grouped_encoder_layer():
     score = w * w + w + w + 1
     proj = (w + 5) * w + w
     assert n["msgeo"] - n["base"] == 3 * (mlp1 + mlp2) + score + proj
+
+
+def test_msgeograsp_is_the_default_training_config():
+    """``python -m jaxgrasp.train`` without --config trains MSGeoGrasp (both modules on)."""
+    from jaxgrasp import config as config_lib
+    from jaxgrasp import train as T
+
+    cfg = config_lib.load_config(T.DEFAULT_CONFIG)
+    assert cfg.model.name == "msgeograsp" and cfg.model.ms and cfg.model.geo
+    assert isinstance(T.build_model(cfg).heads, MG.MSGeoHeads)
