@@ -229,14 +229,19 @@ def test_bad_input_errors():
     quantize=st.booleans(),
 )
 def test_property_matches_reference(seed, scale, p_valid, quantize):
-    # one shape (one compile), random clouds, masks, scales, ties
+    _check_random_cloud(seed, scale, p_valid, quantize, block=32, reg_chunks=2, coord_chunks=1)
+
+
+def _check_random_cloud(seed, scale, p_valid, quantize, **kernel):
+    """One shape (one compile): a random cloud, mask and scale (quantised: duplicates and equal
+    distances) through the kernel with ``kernel`` options = the numpy reference bit for bit."""
     rng = np.random.default_rng(seed)
     p = rng.normal(size=(2, 96, 3)) * scale
     if quantize:
         p = np.round(p / scale * 2) * scale / 2  # duplicates and equal distances
     p = p.astype(np.float32)
     mask = rng.random((2, 96)) < p_valid
-    idx, count, mind, _ = _core(p, mask, 24, block=32, reg_chunks=2, coord_chunks=1)
+    idx, count, mind, _ = _core(p, mask, 24, **kernel)
     for i in range(2):
         ri, rc, rmind = fps_reference(p[i], 24, mask[i])
         np.testing.assert_array_equal(idx[i], ri)
@@ -345,18 +350,7 @@ def test_pruned_jit_vmap_no_recompile():
     quantize=st.booleans(),
 )
 def test_property_pruned_matches_reference(seed, scale, p_valid, quantize):
-    rng = np.random.default_rng(seed)
-    p = rng.normal(size=(2, 96, 3)) * scale
-    if quantize:
-        p = np.round(p / scale * 2) * scale / 2  # duplicates and equal distances
-    p = p.astype(np.float32)
-    mask = rng.random((2, 96)) < p_valid
-    idx, count, mind, _ = _core(p, mask, 24, block=16, reg_chunks=4, coord_chunks=1, prune=True)
-    for i in range(2):
-        ri, rc, rmind = fps_reference(p[i], 24, mask[i])
-        np.testing.assert_array_equal(idx[i], ri)
-        assert int(count[i]) == rc
-        np.testing.assert_array_equal(mind[i].view(np.int32), rmind.view(np.int32))
+    _check_random_cloud(seed, scale, p_valid, quantize, block=16, reg_chunks=4, coord_chunks=1, prune=True)
 
 
 def _np_spread3(v):
