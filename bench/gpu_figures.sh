@@ -2,7 +2,7 @@
 # The GPU figures still to be recorded in bench/RESULTS.md (issues 5, 6, 8, 9), one command each,
 # in the order of their cost. Run on the GPU machine from the repo root; each step has its own time
 # limit so a slow one cannot take the others' time. Output: bench/gpu_figures_<date>/<step>.txt.
-#   bash bench/gpu_figures.sh [step ...]     # steps: eval train msgeo agreement (default), medium econ
+#   bash bench/gpu_figures.sh [step ...]     # steps: fps eval train msgeo agreement (default), medium econ
 # (medium / econ: the issue 8 training run, several calls of at most $LIMIT s each; each resumes)
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -12,13 +12,16 @@ OUT="${OUT:-bench/gpu_figures_$(date +%F)}"
 mkdir -p "$OUT"
 ROOT="$JAXGRASP_CACHE/tiny"
 steps=("$@")
-[ ${#steps[@]} -eq 0 ] && steps=(eval train msgeo agreement)
-if [ ! -f "$ROOT/synth_summary.json" ]; then
+[ ${#steps[@]} -eq 0 ] && steps=(fps eval train msgeo agreement)
+if [[ " ${steps[*]} " =~ \ (eval|train|msgeo)\  ]] && [ ! -f "$ROOT/synth_summary.json" ]; then
+    # the tiny set these steps read (~70 s on the 16-core GPU machine)
     timeout 300 python -m jaxgrasp.synth --config configs/synth.py:tiny --out "$ROOT" --workers "$(nproc)" \
         > "$OUT/synth.txt" 2>&1 || echo "synth failed (see $OUT/synth.txt)"
 fi
 for s in "${steps[@]}"; do
     case "$s" in
+        fps)  # issue 3: FPS on the GPU (target < 2.5 ms), the pruned Pallas kernel and its sweep; rows print as measured
+            JAXGRASP_FPS_SWEEP=1 timeout "${LIMIT:-300}" python bench/kernels.py --repeats 10 --only sampling ;;
         eval)  # issue 6: evaluation frames/s (target: a 90 x 256 split in < 5 min = 77 frames/s)
             timeout 400 python bench/bench_eval.py --root "$ROOT" --make-dump baseline --score both ;;
         train)  # issue 8: samples/s (> 50), latency per frame (< 30 ms), parameters
