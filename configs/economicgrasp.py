@@ -13,7 +13,8 @@ Variants:
            MSGeoGrasp's, configs/msgeograsp.py:msgeo-demo, built on these): about 10 minutes
            on a 2-core CPU from nothing (the tiny synthetic set generated on first use,
            ~2 min; 600 steps at batch 2, ~5 min; evaluation of its test scenes, ~1 min):
-           4096 points, 128 seeds, INIT_DIM 16, planes 16-32, 64 output channels.
+           4096 points, 128 seeds, INIT_DIM 16, planes 16-32, 64 output channels, a 12.5 mm
+           supervision radius (tiny's labels are 2.5 cm apart).
   gpu      the reference sizes trained on the GPU machine on configs/synth.py:medium (100
            training scenes, 1,600 frames; generated into $JAXGRASP_CACHE on first use):
            10 epochs at batch 4 (4,000 steps), 8 loader threads, evaluation of the 30 test
@@ -119,6 +120,9 @@ def get_config(variant: str = "") -> ml_collections.ConfigDict:
         c.train.progress = False  # a log line every log_every steps instead (logs of time-limited runs)
         c.eval.ann_stride = 8  # 8 frames of each test scene's 64
     if variant == "demo":
+        # half tiny's 2.5 cm label grid: at the reference's 5 mm (made for GraspNet-dense labels) ~1 of 60 seeds
+        # a batch is supervised on tiny, at 12.5 mm ~40 (measured: MSGeoGrasp demo AP x100 0.00 -> 0.70)
+        c.model.match_radius = 0.0125
         c.data.num_points = 4096
         c.data.label_capacity = 4096
         c.model.init_dim = 16
