@@ -158,10 +158,10 @@ class EconomicGrasp(nnx.Module):
         else:
             raise ValueError(f"model.backbone: expected 'minkunet' or 'pointnet2', got {kind!r}")
         heads = heads or EconomicHeads
+        optional = {k: conv(cfg[k]) for k, conv in (("group_width", int), ("match_radius", float)) if k in cfg}
         self.heads = heads(int(cfg.feature_dim), num_seeds=int(cfg.num_seeds), num_views=int(cfg.num_views),
                            graspness_threshold=float(cfg.graspness_threshold), dropout=float(cfg.dropout),
-                           group_width=int(cfg.get("group_width", 256)),
-                           match_radius=float(cfg.get("match_radius", 0.005)), rngs=rngs)
+                           rngs=rngs, **optional)  # absent (older run folders): the heads' defaults
 
     def __call__(self, points: jax.Array, point_mask: jax.Array, *, targets: Mapping[str, jax.Array] | None = None,
                  key: jax.Array | None = None) -> dict[str, Any]:

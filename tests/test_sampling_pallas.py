@@ -221,13 +221,13 @@ def test_bad_input_errors():
             f(p, 4)
 
 
+_RANDOM_CLOUD = dict(seed=st.integers(0, 2**31 - 1), scale=st.sampled_from([1e-3, 1.0, 100.0]),
+                     p_valid=st.sampled_from([0.2, 0.9]), quantize=st.booleans())
+"""Strategies of ``_check_random_cloud``'s arguments (the property tests)."""
+
+
 @settings(max_examples=15, deadline=None, derandomize=True)
-@given(
-    seed=st.integers(0, 2**31 - 1),
-    scale=st.sampled_from([1e-3, 1.0, 100.0]),
-    p_valid=st.sampled_from([0.2, 0.9]),
-    quantize=st.booleans(),
-)
+@given(**_RANDOM_CLOUD)
 def test_property_matches_reference(seed, scale, p_valid, quantize):
     _check_random_cloud(seed, scale, p_valid, quantize, block=32, reg_chunks=2, coord_chunks=1)
 
@@ -343,12 +343,7 @@ def test_pruned_jit_vmap_no_recompile():
 
 
 @settings(max_examples=10, deadline=None, derandomize=True)
-@given(
-    seed=st.integers(0, 2**31 - 1),
-    scale=st.sampled_from([1e-3, 1.0, 100.0]),
-    p_valid=st.sampled_from([0.2, 0.9]),
-    quantize=st.booleans(),
-)
+@given(**_RANDOM_CLOUD)
 def test_property_pruned_matches_reference(seed, scale, p_valid, quantize):
     _check_random_cloud(seed, scale, p_valid, quantize, block=16, reg_chunks=4, coord_chunks=1, prune=True)
 

@@ -143,7 +143,7 @@ from jaxgrasp.grasp import generate_views
 from . import layout as L
 from .batches import Workspace
 from .graspnet import Frame, GraspNetRoot
-from .labels import labels_to_grasps
+from .labels import labels_to_grasps, padded_size
 
 __all__ = [
     "GSNET_FRIC_THRESH", "VIEW_FRIC_THRESH", "ECONOMIC_POINT_THRESH", "HGGD_FRIC_THRESH", "MAX_WIDTH",
@@ -889,7 +889,7 @@ def hggd_labels(source: FrameSource, model_points: Sequence[np.ndarray] | None, 
         g[:, 13:16] = refine_centres(g[:, 13:16], rot, g[:, 1], g[:, 3], mp)
     if len(g):
         # padded to a power of two (>= 64) with invalid rows: a handful of compiled NMS sizes, not one per frame
-        n, cap = len(g), max(64, 1 << (len(g) - 1).bit_length())
+        n, cap = len(g), padded_size(len(g))
         tt = np.zeros((cap, 3), np.float32)
         rr = np.tile(np.eye(3, dtype=np.float32), (cap, 1, 1))
         ss = np.zeros(cap, np.float32)

@@ -91,7 +91,7 @@ from . import layout as L
 from .objects import ObjectMesh
 
 __all__ = ["DEFAULT_MU_BINS", "WIDTH_MARGIN", "surface_points", "object_labels", "write_object_labels",
-           "labels_to_grasps", "score_grasps", "scene_collision_labels", "write_collision_labels"]
+           "labels_to_grasps", "padded_size", "score_grasps", "scene_collision_labels", "write_collision_labels"]
 
 DEFAULT_MU_BINS = _contacts.DEFAULT_MU_BINS
 WIDTH_MARGIN = 0.01
@@ -376,12 +376,18 @@ def write_object_labels(root: str | os.PathLike, object_id: int, labels: dict[st
     return path
 
 
+def padded_size(n: int, minimum: int = 64) -> int:
+    """The capacity host-side callers pad a variable count n to before a JAX call: the next power
+    of two, at least ``minimum`` (a handful of compiled sizes instead of one per n)."""
+    return max(minimum, 1 << max(0, int(n) - 1).bit_length())
+
+
 def _rotations(approach: np.ndarray, angle: np.ndarray) -> np.ndarray:
-    """(G, 3), (G,) -> (G, 3, 3) float64 ``approach_to_rotation``, on inputs padded to a power of
-    two (>= 64): its eager JAX ops are compiled once per padded size, not once per G (a frame's
-    grasp count; per-G compiles took ~3 s a frame of the derived labels)."""
+    """(G, 3), (G,) -> (G, 3, 3) float64 ``approach_to_rotation``, on inputs padded to
+    ``padded_size(G)``: its eager JAX ops are compiled once per padded size, not once per G (a
+    frame's grasp count; per-G compiles took ~3 s a frame of the derived labels)."""
     g = len(approach)
-    cap = max(64, 1 << max(0, g - 1).bit_length())
+    cap = padded_size(g)
     a = np.zeros((cap, 3), np.float32)
     a[:, 0] = 1.0
     th = np.zeros(cap, np.float32)
