@@ -21,13 +21,13 @@ fi
 for s in "${steps[@]}"; do
     case "$s" in
         fps)  # issue 3: FPS on the GPU (target < 2.5 ms), the pruned Pallas kernel and its sweep; rows print as measured
-            JAXGRASP_FPS_SWEEP=1 timeout "${LIMIT:-300}" python bench/kernels.py --repeats 10 --only sampling ;;
+            JAXGRASP_FPS_SWEEP=1 timeout "${LIMIT_FPS:-${LIMIT:-300}}" python bench/kernels.py --repeats 10 --only sampling ;;
         eval)  # issue 6: evaluation frames/s (target: a 90 x 256 split in < 5 min = 77 frames/s)
-            timeout 400 python bench/bench_eval.py --root "$ROOT" --make-dump baseline --score both ;;
+            timeout "${LIMIT_EVAL:-400}" python bench/bench_eval.py --root "$ROOT" --make-dump baseline --score both ;;
         train)  # issue 8: samples/s (> 50), latency per frame (< 30 ms), parameters
-            timeout 500 python bench/bench_train.py --root "$ROOT" ;;
+            timeout "${LIMIT_TRAIN:-500}" python bench/bench_train.py --root "$ROOT" ;;
         msgeo)  # issue 9: latency of base vs MSGeoGrasp on the same card (paper: +2.3% to +6.0%)
-            timeout 500 python bench/bench_train.py --root "$ROOT" --backbones minkunet \
+            timeout "${LIMIT_MSGEO:-500}" python bench/bench_train.py --root "$ROOT" --backbones minkunet \
                 --compare configs/msgeograsp.py:msgeo ;;
         medium)  # issue 8: the GPU training set (configs/synth.py:medium) into the cache (resumable)
             timeout "${LIMIT:-560}" python -m jaxgrasp.synth --config configs/synth.py:medium \

@@ -67,6 +67,7 @@ TensorBoard: the same scalars (``train/<term>``, ``eval/<split>/<AP>``) go to
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import json
 import math
 import os
@@ -353,6 +354,10 @@ class TrainData:
                 "make them with jaxgrasp.synth (derived=True) or jaxgrasp.label")
         self.frames = frames
         self._econ = {s: derived.read_economic_labels(self.root.root, s) for s in sorted({f[0] for f in frames})}
+        views = {s: e.vgraspness.shape[1] for s, e in self._econ.items()}
+        if len(set(views.values())) != 1:
+            raise ValueError(f"TrainData: the scenes' economic labels disagree on the number of views: {views}")
+        self._num_views = next(iter(views.values()))
         self.batch_size, self.seed = int(batch_size), int(seed)
         augment = batches_lib.Augment() if data.augment else None
         self.loader = batches_lib.Loader(
@@ -365,37 +370,66 @@ class TrainData:
         s, c, a = self.frames[index]
         return self.root.load_frame(s, c, a)
 
-    def _targets(self, step: int, batch: dict) -> dict[str, np.ndarray]:
+    def _targets(self, step: int, batch: dict, pool: concurrent.futures.Executor | None = None
+                 ) -> dict[str, np.ndarray]:
+        """The training batch of global ``step`` from the loader's ``batch``: the (B, ...) arrays of
+        ``_BATCH_KEYS``, sample i's slice filled by ``_sample_targets`` (in ``pool`` when given)."""
+        b = self.batch_size
+        n = batch["points"].shape[1]
+        k_obj = batch["object_poses"].shape[1]
+        cap, nv = int(self.data.label_capacity), self._num_views
+        out = {
+            "points": np.empty((b, n, 3), np.float32), "point_mask": np.empty((b, n), bool),
+            "objectness": np.empty((b, n), np.int32), "graspness": np.empty((b, n), np.float32),
+            "label_points": np.empty((b, cap, 3), np.float32), "label_mask": np.empty((b, cap), bool),
+            "label_object": np.empty((b, cap), np.int32), "label_vgraspness": np.empty((b, cap, nv), np.float32),
+            "label_angle": np.empty((b, cap, nv), np.int8), "label_depth": np.empty((b, cap, nv), np.int8),
+            "label_score": np.empty((b, cap, nv), np.float32), "label_width": np.empty((b, cap, nv), np.float32),
+            "object_view_rot": np.empty((b, k_obj, nv, 3, 3), np.float32),
+        }
+        jobs = [(self._sample_targets, step, batch, i, {k: v[i] for k, v in out.items()}) for i in range(b)]
+        if pool is None:
+            for f, *args in jobs:
+                f(*args)
+        else:
+            for fut in [pool.submit(*j) for j in jobs]:
+                fut.result()
+        return out
+
+    def _sample_targets(self, step: int, batch: dict, i: int, out: dict[str, np.ndarray]) -> None:
         from jaxgrasp.data import derived, econ_targets
 
-        out = {k: [] for k in _BATCH_KEYS}
+        s, c, a = self.frames[int(batch["frame_index"][i])]
+        g, mask = derived.read_graspness(self.root.root, s, c, a)
+        img = derived.graspness_image(g, mask).reshape(-1)
+        valid = batch["point_valid"][i] & batch["batch_valid"][i]
+        pts = batch["points"][i]
         near = float(self.data.label_near)
-        for i in range(self.batch_size):
-            s, c, a = self.frames[int(batch["frame_index"][i])]
-            g, mask = derived.read_graspness(self.root.root, s, c, a)
-            img = derived.graspness_image(g, mask).reshape(-1)
-            valid = batch["point_valid"][i] & batch["batch_valid"][i]
-            pts = batch["points"][i]
-            rng = np.random.default_rng(np.random.SeedSequence(self.seed, spawn_key=(2, int(step), i)))
-            t = econ_targets.frame_targets(self._econ[s], batch["object_poses"][i], batch["object_valid"][i],
-                                           capacity=int(self.data.label_capacity), points=pts[valid],
-                                           near=near if near > 0 else None, rng=rng)
-            out["points"].append(pts)
-            out["point_mask"].append(valid)
-            out["objectness"].append((batch["instance"][i] > 0).astype(np.int32))
-            out["graspness"].append(np.where(valid, img[batch["pixel"][i]], 0.0).astype(np.float32))
-            for k, v in t.items():
-                out[k].append(v)
-        return {k: np.stack(v) for k, v in out.items()}
+        rng = np.random.default_rng(np.random.SeedSequence(self.seed, spawn_key=(2, int(step), i)))
+        econ_targets.frame_targets(self._econ[s], batch["object_poses"][i], batch["object_valid"][i],
+                                   capacity=int(self.data.label_capacity), points=pts[valid],
+                                   near=near if near > 0 else None, rng=rng,
+                                   out={k: out[k] for k in _BATCH_KEYS[4:]})
+        out["points"][...] = pts
+        out["point_mask"][...] = valid
+        out["objectness"][...] = batch["instance"][i] > 0
+        out["graspness"][...] = np.where(valid, img[batch["pixel"][i]], 0.0)
 
     def batches(self, start_step: int = 0, prefetch: int | None = None) -> Iterator[dict[str, np.ndarray]]:
         """Batches of global steps start_step, start_step + 1, ... forever, prepared in a
-        background thread ``prefetch`` (default ``data.prefetch``) ahead. ``close()``
-        the returned iterator (it has that method) when done."""
+        background thread ``prefetch`` (default ``data.prefetch``) ahead, each batch's samples'
+        targets in ``data.workers`` threads (numpy and cKDTree release the GIL for the large
+        work); the batches do not depend on the number of threads. ``close()`` the returned
+        iterator (it has that method) when done."""
 
         def gen():
-            for k, b in enumerate(self.loader.batches(int(start_step))):
-                yield self._targets(int(start_step) + k, b)
+            pool = concurrent.futures.ThreadPoolExecutor(max(1, int(self.data.workers)),
+                                                         thread_name_prefix="jaxgrasp-targets")
+            try:
+                for k, b in enumerate(self.loader.batches(int(start_step))):
+                    yield self._targets(int(start_step) + k, b, pool)
+            finally:
+                pool.shutdown(wait=True, cancel_futures=True)
 
         return _Prefetch(gen(), int(self.data.prefetch if prefetch is None else prefetch))
 

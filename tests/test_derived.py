@@ -98,6 +98,22 @@ def test_camera_view_indices():
         D.camera_view_indices(np.eye(4))
 
 
+def test_camera_view_indices_equal_the_plain_argmin_on_many_rotations():
+    # the matmul form must give the (n, V, V) squared-distance argmin exactly, on random proper
+    # and mirrored rotations (augmented samples) and symmetric ones with exact ties
+    rng = np.random.default_rng(5)
+    rots = [random_rotation(rng) for _ in range(150)]
+    rots += [r @ np.diag([1.0, -1.0, 1.0]) for r in rots[:50]]
+    rots += [np.eye(3), np.diag([1.0, -1.0, -1.0]), np.diag([-1.0, 1.0, 1.0]),
+             np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])]
+    r = np.stack(rots)
+    for nv in (300, 60, 2, 1):
+        views = generate_views(nv).astype(np.float64)
+        rv = np.einsum("nij,vj->nvi", r, views)
+        ref = np.argmin(((views[None, :, None, :] - rv[:, None, :, :]) ** 2).sum(-1), axis=-1)
+        np.testing.assert_array_equal(D.camera_view_indices(r, nv), ref, err_msg=f"V {nv}")
+
+
 def look_down_frame(label_patch=1, patch_depth_mm=490, depth_mm=500, w=40, h=30, ids=(0,), poses=None):
     """A camera 0.5 m above the table looking straight down; a patch of label
     ``label_patch`` at ``patch_depth_mm``."""

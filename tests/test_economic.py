@@ -381,3 +381,13 @@ def test_frame_targets_dense_views():
     assert small["label_mask"].sum() == 2
     with pytest.raises(ValueError, match="capacity"):
         econ_targets.frame_targets(lab, poses, capacity=0)
+    # out=: the same arrays written into given (dirty) buffers, e.g. slices of a batch
+    bufs = {k: np.full_like(v, 7) for k, v in out.items()}
+    got = econ_targets.frame_targets(lab, poses, np.array([True, True, False]), capacity=8, out=bufs)
+    assert got is bufs
+    for k in out:
+        np.testing.assert_array_equal(bufs[k], out[k], err_msg=k)
+    with pytest.raises(ValueError, match="label_angle"):
+        econ_targets.frame_targets(lab, poses, capacity=8, out={**bufs, "label_angle": bufs["label_angle"][:4]})
+    with pytest.raises(ValueError, match="keys"):
+        econ_targets.frame_targets(lab, poses, capacity=8, out={"label_points": bufs["label_points"]})

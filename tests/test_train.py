@@ -91,6 +91,19 @@ def test_data_batches_fixed_shape_and_reproducible(root):
     assert a["label_points"].shape == (2, L, 3) and a["object_view_rot"].shape == (2, cfg.data.max_objects, 300, 3, 3)
     for k in a:
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)  # the batch of a step depends only on (seed, step)
+    cfg.data.workers = 3  # ... not on the threads that make the samples and their targets
+    data = T.TrainData(root, cfg.data, 2, cfg.seed)
+    try:
+        it = data.batches(3)
+        c = next(it)
+        it.close()
+        serial = data._targets(3, next(data.loader.batches(3)))  # no pool: in this thread
+    finally:
+        data.close()
+    assert set(c) == set(a) == set(serial)
+    for k in a:
+        np.testing.assert_array_equal(c[k], a[k], err_msg=k)
+        np.testing.assert_array_equal(serial[k], a[k], err_msg=k)
     assert a["point_mask"].all() and set(np.unique(a["objectness"])) == {0, 1}
     assert 0.0 <= a["graspness"].min() and a["graspness"].max() <= 1.0 and a["graspness"].max() > 0
     assert a["label_mask"].any()

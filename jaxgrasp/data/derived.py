@@ -363,9 +363,24 @@ def camera_view_indices(rotation: Any, num_views: int = 300) -> np.ndarray:
         raise ValueError(f"camera_view_indices: expected finite rotations (3, 3) or (n, 3, 3), got {r.shape}")
     views = generate_views(num_views).astype(np.float64)
     rv = np.einsum("nij,vj->nvi", r.reshape(-1, 3, 3), views)  # (n, V_obj, 3)
-    d2 = ((views[None, :, None, :] - rv[:, None, :, :]) ** 2).sum(-1)  # (n, V_cam, V_obj)
-    idx = np.argmin(d2, axis=-1)
+    # |v_j - R v_i|^2 = |v_j|^2 + |R v_i|^2 - 2 v_j . R v_i, so per camera view j the nearest i is
+    # the largest 2 v_j . R v_i - |R v_i|^2 (one matmul instead of the (n, V, V, 3) differences; the
+    # float32 views are unit only to ~1e-7, hence the |R v_i|^2 term). Rows whose best
+    # two scores are within _VIEW_TIE_GAP (ties, or rounding could order them differently) are decided
+    # by the squared distances themselves, so the result is the plain argmin's, ties to the lower i.
+    score = 2.0 * np.matmul(views, rv.transpose(0, 2, 1)) - (rv * rv).sum(-1)[:, None, :]  # (n, V_cam, V_obj)
+    idx = np.argmax(score, axis=-1)
+    if score.shape[-1] > 1:
+        best = np.take_along_axis(score, idx[..., None], -1)[..., 0]
+        np.put_along_axis(score, idx[..., None], -np.inf, -1)
+        near = np.argwhere(best - score.max(-1) < _VIEW_TIE_GAP)
+        if len(near):
+            d2 = ((views[near[:, 1], None, :] - rv[near[:, 0]]) ** 2).sum(-1)  # (t, V_obj)
+            idx[near[:, 0], near[:, 1]] = np.argmin(d2, axis=-1)
     return idx[0] if single else idx
+
+
+_VIEW_TIE_GAP = 1e-9  # score gap below which camera_view_indices checks the exact distances
 
 
 def workspace_mask(frame: Frame, outlier: float = 0.02) -> tuple[np.ndarray, bool]:

@@ -37,6 +37,7 @@ Memory: 14 V bytes per label point (L = 8192, V = 300: 34 MB a frame).
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import numpy as np
@@ -50,14 +51,23 @@ __all__ = ["frame_targets", "template_view_rotations"]
 
 
 def template_view_rotations(num_views: int = 300) -> np.ndarray:
-    """(V, 3, 3) float32 ``approach_to_rotation(-views[j], 0)`` (camera lattice)."""
+    """(V, 3, 3) float32 ``approach_to_rotation(-views[j], 0)`` (camera lattice); a
+    read-only array computed once per V (it is needed for every frame)."""
+    return _template_view_rotations(int(num_views))
+
+
+@functools.lru_cache(maxsize=8)
+def _template_view_rotations(num_views: int) -> np.ndarray:
     v = generate_views(num_views)
-    return np.asarray(approach_to_rotation(-v, np.zeros(num_views, np.float32)), np.float32)
+    r = np.array(approach_to_rotation(-v, np.zeros(num_views, np.float32)), np.float32)
+    r.setflags(write=False)
+    return r
 
 
 def frame_targets(labels: EconomicLabels, object_poses: Any, object_valid: Any = None, *, capacity: int,
                   points: Any = None, near: float | None = 0.01,
-                  rng: np.random.Generator | None = None) -> dict[str, np.ndarray]:
+                  rng: np.random.Generator | None = None,
+                  out: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
     """Fixed-shape EconomicGrasp targets of one frame (module docstring).
 
     Args:
@@ -73,8 +83,13 @@ def frame_targets(labels: EconomicLabels, object_poses: Any, object_valid: Any =
       near: metres or None (keep all).
       rng: draws which label points to keep when more than L remain (a uniform
         subset, kept in label order); None = the first L (deterministic).
+      out: optional dict of writable arrays with exactly the module docstring's keys,
+        shapes and dtypes (e.g. one sample's slices of preallocated batch arrays): they
+        are overwritten in place and returned, which saves allocating and stacking
+        ~14 V bytes a label point per frame in a training loader.
 
-    Returns the dict of the module docstring. No label point: all masks False.
+    Returns the dict of the module docstring (``out`` itself when given). No label
+    point: all masks False.
 
     Raises ValueError for bad shapes, capacity < 1, or labels that refer to a
     missing object slot; TypeError when labels is not an EconomicLabels.
@@ -112,20 +127,31 @@ def frame_targets(labels: EconomicLabels, object_poses: Any, object_valid: Any =
         sel = np.sort(rng.choice(sel, capacity, replace=False)) if rng is not None else sel[:capacity]
     n, L = len(sel), int(capacity)
     tmpl = template_view_rotations(nv)
-    out = {
-        "label_points": np.zeros((L, 3), np.float32),
-        "label_mask": np.zeros(L, bool),
-        "label_object": np.zeros(L, np.int32),
-        "label_vgraspness": np.zeros((L, nv), np.float32),
-        "label_angle": np.full((L, nv), -1, np.int8),
-        "label_depth": np.full((L, nv), -1, np.int8),
-        "label_score": np.zeros((L, nv), np.float32),
-        "label_width": np.zeros((L, nv), np.float32),
-        "object_view_rot": np.broadcast_to(tmpl, (k_obj, nv, 3, 3)).copy(),
+    fills = {  # key: (shape, dtype, padding value)
+        "label_points": ((L, 3), np.float32, 0), "label_mask": ((L,), bool, False),
+        "label_object": ((L,), np.int32, 0), "label_vgraspness": ((L, nv), np.float32, 0),
+        "label_angle": ((L, nv), np.int8, -1), "label_depth": ((L, nv), np.int8, -1),
+        "label_score": ((L, nv), np.float32, 0), "label_width": ((L, nv), np.float32, 0),
+        "object_view_rot": ((k_obj, nv, 3, 3), np.float32, None),
     }
+    if out is None:
+        out = {k: np.full(shape, v if v is not None else 0, dt) for k, (shape, dt, v) in fills.items()}
+    else:
+        if not isinstance(out, dict) or set(out) != set(fills):
+            raise ValueError(f"frame_targets: expected out to be a dict with keys {sorted(fills)}, "
+                             f"got {sorted(out) if isinstance(out, dict) else type(out).__name__}")
+        for k, (shape, dt, v) in fills.items():
+            a = out[k]
+            if not isinstance(a, np.ndarray) or a.shape != shape or a.dtype != dt or not a.flags.writeable:
+                raise ValueError(f"frame_targets: expected out[{k!r}] to be a writable {np.dtype(dt).name} array "
+                                 f"of shape {shape}, got {getattr(a, 'dtype', type(a).__name__)} "
+                                 f"{getattr(a, 'shape', '')}")
+            if v is not None:
+                a[...] = v
+    out["object_view_rot"][...] = tmpl[None]
     if k_obj:
         rot = np.einsum("kij,kvjl->kvil", poses[:, :3, :3], tmpl[posed["view_index"]].astype(np.float64))
-        out["object_view_rot"] = np.where(ov[:, None, None, None], rot, tmpl[None]).astype(np.float32)
+        out["object_view_rot"][ov] = rot[ov]
     if n:
         out["label_points"][:n] = posed["points"][sel]
         out["label_mask"][:n] = True
