@@ -18,6 +18,20 @@ downsample stays slower than numpy on the CPU (2 cores, 2026-12-13: 0.98 ms vs
 scatter): it works on the 20,000 static slots where numpy sees the 7,092 voxels
 (at capacity 7,168 it takes ~0.54 ms), and its ~40 small XLA:CPU kernels cost
 ~20 us each whatever their size; the key sort alone is 0.26 ms.
+2026-12-13, second try (not kept; 2 shared cores, medians of 200 calls): a
+CPU-only path that packs the fine slot into the sort key (parent coordinates
+in only the bits the set's extent needs, plus the slot's bits: 30 bits for
+this set, lax.cond to the general path when more than 31 are needed) drops
+the 0.3 ms binary search and gives bit-identical outputs, but measured
+1.04-1.10 ms against 1.07-1.17 ms for the current path in the same runs
+(numpy 0.43-0.50): within noise, and its cond would turn into "run both"
+under vmap. The floors on XLA:CPU at 20,000 slots: a single-operand int32
+sort costs ~8 ns per element even on sorted input (0.17 ms; nearly sorted
+0.26 ms), any sort carrying a payload (two operands, complex64, top_k,
+argsort) 1.9-2.8 ms, a scatter ~4 ns per update (three or four are needed:
+parents, children, coarse keys, sums), jnp.cumsum 0.13 ms (matmul prefix
+sums 0.06 ms alone, no gain in context). Beating numpy here would need the
+static slots gone (a capacity near the voxel count).
 
 Checks (exact, integer results): voxel coordinates, point -> voxel slots,
 per-voxel counts (means within 1e-6 m); kernel and child maps entry by entry.

@@ -58,6 +58,8 @@ def main():
     ap.add_argument("--steps", type=int, default=20, help="loader-fed steps timed")
     ap.add_argument("--repeats", type=int, default=10)
     ap.add_argument("--backbones", default="minkunet,pointnet2")
+    ap.add_argument("--workers", type=int, default=None,
+                    help="loader threads of the loader-fed row (default: the config's data.workers)")
     ap.add_argument("--compare", default=None, help="another config spec measured beside (e.g. "
                                                      "configs/msgeograsp.py:msgeo)")
     a = ap.parse_args()
@@ -120,6 +122,8 @@ def main():
     c = config_lib.load_config(spec)
     c.data.root = root
     c.model.backbone = kind
+    if a.workers is not None:
+        c.data.workers = a.workers
     _, state, step = T.init_train_state(c, T.make_mesh(1))
     data = T.TrainData(root, c.data, bsz, c.seed)
     it = data.batches(0)

@@ -25,7 +25,7 @@ for s in "${steps[@]}"; do
         eval)  # issue 6: evaluation frames/s (target: a 90 x 256 split in < 5 min = 77 frames/s)
             timeout "${LIMIT_EVAL:-400}" python bench/bench_eval.py --root "$ROOT" --make-dump baseline --score both ;;
         train)  # issue 8: samples/s (> 50), latency per frame (< 30 ms), parameters
-            timeout "${LIMIT_TRAIN:-500}" python bench/bench_train.py --root "$ROOT" ;;
+            timeout "${LIMIT_TRAIN:-500}" python bench/bench_train.py --root "$ROOT" --workers 8 ;;
         msgeo)  # issue 9: latency of base vs MSGeoGrasp on the same card (paper: +2.3% to +6.0%)
             timeout "${LIMIT_MSGEO:-500}" python bench/bench_train.py --root "$ROOT" --backbones minkunet \
                 --compare configs/msgeograsp.py:msgeo ;;

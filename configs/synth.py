@@ -16,8 +16,8 @@ Variants:
          scenes + 10 a test split (100-109, 130-139, 160-169) of 2-6 objects,
          64 views a camera at 640x360, tiny's SDF size, grasp points every
          LABEL_SPACING_MEDIUM m, derived labels on every 8th frame (1,600
-         training frames); one worker process a core. Projected (not yet run
-         whole) ~5 min on the 16-core GPU machine.
+         training frames); one worker process a core. Not yet timed whole on
+         the 16-core GPU machine (its first 131 of 550 tasks: 188 s).
   clean  (suffix, e.g. ``tiny_clean``): the same without depth noise.
 """
 
