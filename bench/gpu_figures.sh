@@ -2,8 +2,9 @@
 # The GPU figures still to be recorded in bench/RESULTS.md (issues 5, 6, 8, 9), one command each,
 # in the order of their cost. Run on the GPU machine from the repo root; each step has its own time
 # limit so a slow one cannot take the others' time. Output: bench/gpu_figures_<date>/<step>.txt.
-#   bash bench/gpu_figures.sh [step ...]     # steps: fps eval train msgeo agreement (default), medium econ
-# (medium / econ: the issue 8 training run, several calls of at most $LIMIT s each; each resumes)
+#   bash bench/gpu_figures.sh [step ...]     # steps: fps eval train msgeo agreement (default), medium econ table3
+# (medium / econ: the issue 8 training run; table3: issue 9's ablation; several calls of at most $LIMIT s each;
+#  each resumes)
 set -uo pipefail
 cd "$(dirname "$0")/.."
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
@@ -39,6 +40,23 @@ for s in "${steps[@]}"; do
             cp "$W"/config.json "$W"/metrics.jsonl "$OUT"/ 2>/dev/null
             cp "$W"/eval.jsonl "$OUT"/ 2>/dev/null
             tail -2 "$W"/metrics.jsonl ;;
+        table3)  # issue 9: the four Table III rows on ${SET:-medium} (medium_clean: clean depth), same budget;
+            # msgeo = stage 2 fine-tuned from the ms run (stage 1). EPOCHS overrides the rows' epochs
+            # (a smaller equal budget). Resumes; a finished row (DONE) is skipped. Rerun until all are DONE.
+            S="${SET:-medium}"
+            end=$((SECONDS + ${LIMIT:-560}))
+            for row in base ms geo msgeo; do
+                W="$JAXGRASP_CACHE/runs/t3-$S-${EPOCHS:-paper}-$row"
+                [ -f "$W/DONE" ] && { echo "$row: done"; continue; }
+                extra=("data.synth_variant=$S")
+                [ -n "${EPOCHS:-}" ] && extra+=("train.epochs=$EPOCHS")
+                [ "$row" = msgeo ] && extra+=("train.init_from=$JAXGRASP_CACHE/runs/t3-$S-${EPOCHS:-paper}-ms")
+                left=$((end - SECONDS)); [ "$left" -lt 60 ] && { echo "$row: no time left"; break; }
+                timeout "$left" python -m jaxgrasp.train --config "configs/msgeograsp.py:$row-gpu" \
+                    --workdir "$W" "${extra[@]}" && touch "$W/DONE"
+                mkdir -p "$OUT/t3-$S-$row"; cp "$W"/config.json "$W"/metrics.jsonl "$W"/eval.jsonl "$OUT/t3-$S-$row/" 2>/dev/null
+                [ -f "$W/DONE" ] || break  # out of time: the next call resumes this row
+            done ;;
         agreement)  # issue 5: analytic vs MJX agreement on a larger sample
             timeout 500 python bench/bench_validate.py --skip-speed --objects 0,12,24,40,64,80 --grasps 256 ;;
         *) echo "unknown step $s"; continue ;;

@@ -7,7 +7,9 @@ Variant = ``<row>[-<size>]``:
         ms     + multi-scale cylindrical local features (III-B)
         geo    + geometric feature enhancement (III-C) alone
         msgeo  + both: MSGeoGrasp (default)
-  size  full (default; the reference sizes of configs/economicgrasp.py), demo (the CPU
+  size  full (default; the reference sizes of configs/economicgrasp.py), gpu (the same on the
+        GPU training set configs/synth.py:medium, as configs/economicgrasp.py:gpu; the
+        Table III runs, ``bash bench/gpu_figures.sh table3``), demo (the CPU
         demo sizes, encoders 128 wide, 500 steps: ~10 min on 2 cores; ``msgeo-demo`` is
         what ``python -m jaxgrasp.train`` runs without arguments), small (a CPU smoke run
         of a minute)
@@ -35,7 +37,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import economicgrasp  # noqa: E402  (the framework's config: sizes, data, train, detect, eval)
 
 ROWS = {"base": (False, False), "ms": (True, False), "geo": (False, True), "msgeo": (True, True)}
-SIZES = ("full", "demo", "small")
+SIZES = ("full", "gpu", "demo", "small")
 
 
 def get_config(variant: str = "") -> ml_collections.ConfigDict:
@@ -53,7 +55,7 @@ def get_config(variant: str = "") -> ml_collections.ConfigDict:
     if size == "demo":  # python -m jaxgrasp.train without arguments runs msgeo-demo: ~10 min on 2 CPU cores
         c.model.group_width = 128  # the four scales' encoders at 256 wide train ~2x slower on the CPU
         c.train.num_steps = 500
-    if size == "full":
+    if size in ("full", "gpu"):
         if row == "msgeo":  # stage 2: the Geo module fine-tuned from a stage-1 (ms) run
             c.train.batch_size, c.train.learning_rate, c.train.epochs = 2, 3e-4, 8
         else:
