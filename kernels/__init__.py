@@ -19,7 +19,8 @@ One concept per module:
   collision   gripper_collision (model-free collision and emptiness, protocol gripper)
   voxel       voxelize, kernel_map, downsample, upsample_map (sparse 3-D conv maps)
   contacts    jaw_contacts, force_closure_mu, contact_angles (dense grasp labels, evaluation)
-  mesh        closest_point_on_triangles, winding_number, signed_distance, ray_mesh_intersect, tile_order
+  mesh        closest_point_on_triangles, winding_number, signed_distance, ray_mesh_intersect, tile_order,
+              prepare_ray_mesh / ray_mesh_intersect_prepared / _batched (a mesh prepared once, cast many times)
 """
 
 from .anchors import AnchorShift, shift_anchors, uniform_anchors
@@ -38,7 +39,9 @@ from .heatmap import (
     grid_attributes,
 )
 from .contacts import DEFAULT_MU_BINS, ForceClosure, JawContacts, contact_angles, force_closure_mu, jaw_contacts
-from .mesh import ClosestPoint, RayHit, closest_point_on_triangles, mesh_triangles, ray_mesh_intersect, signed_distance, tile_order, winding_number
+from .mesh import (ClosestPoint, RayHit, RayMesh, closest_point_on_triangles, mesh_triangles, prepare_ray_mesh,
+                   ray_mesh_intersect, ray_mesh_intersect_batched, ray_mesh_intersect_prepared, signed_distance,
+                   stack_ray_meshes, tile_order, winding_number)
 from .nms import grasp_nms, nms_of_grasps
 from .sampling import farthest_point_sample
 from .transforms import invert_pose, transform_points
@@ -54,6 +57,7 @@ __all__ = [
     "kernel_offsets", "knn", "local_geometry", "masked_covariance", "multi_scale_cylinder_query",
     "multi_scale_geometry", "nms_of_grasps", "shift_anchors", "transform_points", "uniform_anchors",
     "upsample_map", "voxelize",
-    "ClosestPoint", "RayHit", "closest_point_on_triangles", "mesh_triangles", "ray_mesh_intersect", "tile_order",
-    "signed_distance", "winding_number",
+    "ClosestPoint", "RayHit", "RayMesh", "closest_point_on_triangles", "mesh_triangles", "prepare_ray_mesh",
+    "ray_mesh_intersect", "ray_mesh_intersect_batched", "ray_mesh_intersect_prepared", "stack_ray_meshes",
+    "tile_order", "signed_distance", "winding_number",
 ]

@@ -74,6 +74,17 @@ every batch member is done: still exact, no longer cheaper.)
 
 All ops take one mesh and one set of queries; batch with ``jax.vmap``. They
 jit themselves (chunk sizes static); calling them inside an outer jit is fine.
+
+Prepare once, cast often: ``prepare_ray_mesh`` does the per-mesh half of
+``ray_mesh_intersect`` (clean and chunk the faces, chunk and mesh boxes, the
+per-face constants: O(F) work on every call there) and returns a ``RayMesh``
+pytree that stays on the device; ``ray_mesh_intersect_prepared`` casts on
+it, and ``ray_mesh_intersect_batched`` casts K meshes' own rays in one call
+(a stack from ``stack_ray_meshes`` or a (K, F, 3, 3) ``prepare_ray_mesh``):
+one culling loop over all meshes' chunks (``method="loop"``, the CPU form),
+or every face of every chunk the loop would visit with its tie rule
+reproduced (``"dense"``, for devices where a loop step costs more than a
+chunk). All give bit-identical hits to ``ray_mesh_intersect``.
 """
 
 from __future__ import annotations
@@ -89,9 +100,13 @@ from jax import lax
 
 from jaxgrasp import _checks
 
+# The prepare-once ray API (RayMesh, prepare_ray_mesh, stack_ray_meshes, ray_mesh_intersect_prepared,
+# ray_mesh_intersect_batched) is public here but not yet in __all__: kernels/__init__.py re-exports
+# every name of __all__ (tests/test_kernels_api.py) and is edited separately.
 __all__ = [
-    "ClosestPoint", "RayHit", "closest_point_on_triangles", "mesh_triangles", "ray_mesh_intersect",
-    "signed_distance", "tile_order", "winding_number",
+    "ClosestPoint", "RayHit", "RayMesh", "closest_point_on_triangles", "mesh_triangles", "prepare_ray_mesh",
+    "ray_mesh_intersect", "ray_mesh_intersect_batched", "ray_mesh_intersect_prepared", "signed_distance",
+    "stack_ray_meshes", "tile_order", "winding_number",
 ]
 
 # Chunk defaults per backend: (face_chunk, point_chunk). CPU values measured on
@@ -753,33 +768,84 @@ def _slab(o, d, lo, hi):
     return tn, tf
 
 
-@functools.partial(jax.jit, static_argnames=("fc", "pc"))
-def _ray_impl(origins, directions, triangles, face_mask, t_min, t_max, *, fc, pc):
-    dt = _dtype(origins, directions, triangles)
+class RayMesh(NamedTuple):
+    """A triangle mesh prepared once for ray casting (``prepare_ray_mesh``): a pytree.
+
+    The faces cut into n chunks of fc consecutive faces (invalid faces zeroed
+    and masked, zero padding to whole chunks), in the mesh's own frame and
+    units (metres), one float dtype throughout.
+
+    Attributes:
+      chunks: dict of (n, fc) float arrays, the per-face constants of the
+        watertight test (canonical edge pairs ``c{e}xyz = Q x P``,
+        ``e{e}xyz = Q - P``, signs ``s{e}``, normal ``nxyz`` and ``na = n . A``).
+      lo, hi: (n, 3) float, each chunk's bounding box of its valid faces,
+        widened by ``1e-4`` of the mesh's extent (empty chunks: lo > hi).
+      blo, bhi: (1, 3) float, the same widened box of all valid faces.
+
+    A stack of K meshes with the same chunk layout has a leading K axis on
+    every leaf (``stack_ray_meshes``). Pass it to ``ray_mesh_intersect_prepared``
+    / ``ray_mesh_intersect_batched`` instead of re-deriving all of this per call.
+    """
+
+    chunks: dict
+    lo: jax.Array
+    hi: jax.Array
+    blo: jax.Array
+    bhi: jax.Array
+
+
+def _ray_prepare(triangles, face_mask, fc, dt) -> RayMesh:
     tri, valid, lo, hi = _faces(triangles.astype(dt), face_mask, fc)  # invalid: zero normal, no hit
     blo, bhi = _valid_bounds(tri, valid)
     eps = 1e-4 * jnp.max(jnp.maximum(bhi - blo, 0)) + jnp.asarray(jnp.finfo(dt).tiny, dt)
     lo, hi = lo - eps, hi + eps  # conservative chunk boxes, far beyond rounding (empty ones stay empty)
     blo, bhi = (blo - eps)[None], (bhi + eps)[None]
-    chunks = _split_faces(_ray_faces(tri), fc)
-    origins, directions = origins.astype(dt), directions.astype(dt)
-    ok = jnp.all(jnp.isfinite(origins), -1) & jnp.all(jnp.isfinite(directions), -1)
-    o = jnp.where(ok[:, None], origins, 0)
-    d = jnp.where(ok[:, None], directions, 0)  # zero direction: no hit
-    t_min, t_max = jnp.asarray(t_min, dt), jnp.asarray(t_max, dt)
+    return RayMesh(_split_faces(_ray_faces(tri), fc), lo, hi, blo, bhi)
+
+
+def _ray_query(ob, db):
+    """Per-ray terms of the pair test: (ox, oy, oz, dx, dy, dz, mx, my, mz), m = d x o."""
+    m = jnp.cross(db, ob)
+    return (ob[:, 0], ob[:, 1], ob[:, 2], db[:, 0], db[:, 1], db[:, 2], m[:, 0], m[:, 1], m[:, 2])
+
+
+def _chunk_entries(mesh: RayMesh, ob, db, t_min, t_max):
+    """Slab entries of a block of rays into one mesh's chunk boxes: ``tn`` (n, Q),
+    +inf where the chunk's box cannot hold a hit of that ray in range, and
+    ``first`` (n,), its minimum over the block (the chunks' visiting key)."""
+    tn, tf = _slab(ob, db, mesh.lo, mesh.hi)  # (n, Q)
+    tn = jnp.maximum(tn, t_min)
+    box = (tn <= tf) & (tn <= t_max)  # the ray may hit a face of the chunk
+    tn = jnp.where(box, tn, jnp.inf)
+    return tn, jnp.min(tn, axis=1)  # (n,) earliest entry over the block
+
+
+def _mesh_any_hit(mesh: RayMesh, ob, db, t_min, t_max):
+    """() bool: some ray of the block meets the whole mesh's box in range."""
+    gn, gf = _slab(ob, db, mesh.blo, mesh.bhi)  # (1, Q)
+    gn = jnp.maximum(gn, t_min)
+    return jnp.any((gn <= gf) & (gn <= t_max))
+
+
+def _ray_entries(mesh: RayMesh, ob, db, t_min, t_max):
+    tn, first = _chunk_entries(mesh, ob, db, t_min, t_max)
+    return tn, first, _mesh_any_hit(mesh, ob, db, t_min, t_max)
+
+
+def _ray_cast(mesh: RayMesh, o, d, t_min, t_max, pc):
+    """Nearest hits (t (R,), face (R,)) of clean rays o, d (R, 3) on a prepared mesh, in blocks of pc."""
+    chunks = mesh.chunks
+    fc = next(iter(chunks.values())).shape[1]
+    dt = o.dtype
 
     def pair(ox, oy, oz, dx, dy, dz, mx, my, mz, f):
         return _pair_ray(ox, oy, oz, dx, dy, dz, mx, my, mz, t_min, t_max, f)
 
     def chunks_loop(ob, db):
-        m = jnp.cross(db, ob)  # d x o, per ray
-        q = (ob[:, 0], ob[:, 1], ob[:, 2], db[:, 0], db[:, 1], db[:, 2], m[:, 0], m[:, 1], m[:, 2])
+        q = _ray_query(ob, db)
         qr = tuple(x[None, :] for x in q)
-        tn, tf = _slab(ob, db, lo, hi)  # (n, Q)
-        tn = jnp.maximum(tn, t_min)
-        box = (tn <= tf) & (tn <= t_max)  # the ray may hit a face of the chunk
-        tn = jnp.where(box, tn, jnp.inf)
-        first = jnp.min(tn, axis=1)  # (n,) earliest entry over the block
+        tn, first = _chunk_entries(mesh, ob, db, t_min, t_max)
 
         def body(c):
             firsts, best, arg = c
@@ -799,15 +865,313 @@ def _ray_impl(origins, directions, triangles, face_mask, t_min, t_max, *, fc, pc
         return best, _resolve(pair, chunks, arg, q, fc)
 
     def block(ob, db):
-        gn, gf = _slab(ob, db, blo, bhi)  # (1, Q): the whole mesh's box first
-        gn = jnp.maximum(gn, t_min)
-        any_hit = jnp.any((gn <= gf) & (gn <= t_max))
+        any_hit = _mesh_any_hit(mesh, ob, db, t_min, t_max)  # the whole mesh's box first
         miss = (jnp.full((ob.shape[0],), jnp.inf, dt), jnp.full((ob.shape[0],), -1, jnp.int32))
         return lax.cond(any_hit, chunks_loop, lambda *_: miss, ob, db)
 
-    t, pos = _map_blocks(block, (o, d), o.shape[0], pc)
+    return _map_blocks(block, (o, d), o.shape[0], pc)
+
+
+def _clean_rays(origins, directions, dt):
+    origins, directions = origins.astype(dt), directions.astype(dt)
+    ok = jnp.all(jnp.isfinite(origins), -1) & jnp.all(jnp.isfinite(directions), -1)
+    o = jnp.where(ok[..., None], origins, 0)
+    d = jnp.where(ok[..., None], directions, 0)  # zero direction: no hit
+    return o, d, ok
+
+
+def _ray_result(t, pos, ok, dt):
     hit = ok & (pos >= 0) & (t < jnp.inf)
     return RayHit(jnp.where(hit, t, jnp.inf).astype(dt), jnp.where(hit, pos, -1).astype(jnp.int32), hit)
+
+
+@functools.partial(jax.jit, static_argnames=("fc", "pc"))
+def _ray_impl(origins, directions, triangles, face_mask, t_min, t_max, *, fc, pc):
+    dt = _dtype(origins, directions, triangles)
+    mesh = _ray_prepare(triangles, face_mask, fc, dt)
+    o, d, ok = _clean_rays(origins, directions, dt)
+    t_min, t_max = jnp.asarray(t_min, dt), jnp.asarray(t_max, dt)
+    t, pos = _ray_cast(mesh, o, d, t_min, t_max, pc)
+    return _ray_result(t, pos, ok, dt)
+
+
+@functools.partial(jax.jit, static_argnames=("pc",))
+def _ray_prepared_impl(origins, directions, mesh, t_min, t_max, *, pc):
+    dt = mesh.lo.dtype
+    o, d, ok = _clean_rays(origins, directions, dt)
+    t_min, t_max = jnp.asarray(t_min, dt), jnp.asarray(t_max, dt)
+    t, pos = _ray_cast(mesh, o, d, t_min, t_max, pc)
+    return _ray_result(t, pos, ok, dt)
+
+
+def _batched_loop(mesh: RayMesh, o, d, t_min, t_max, active):
+    """K meshes, one block of rays each (o, d (K, R, 3)): one culling loop over all
+    (mesh, chunk) pairs, each mesh's chunks visited in its own entry order."""
+    chunks = mesh.chunks
+    kk, n, fc = next(iter(chunks.values())).shape
+    r = o.shape[1]
+    dt = o.dtype
+
+    def pair(ox, oy, oz, dx, dy, dz, mx, my, mz, f):
+        return _pair_ray(ox, oy, oz, dx, dy, dz, mx, my, mz, t_min, t_max, f)
+
+    tn, first, any_hit = jax.vmap(lambda m, ob, db: _ray_entries(m, ob, db, t_min, t_max))(mesh, o, d)
+    q = jax.vmap(_ray_query)(o, d)  # 9 x (K, R)
+    firsts = jnp.where((any_hit & active)[:, None], first, jnp.inf).reshape(kk * n)
+
+    def body(c):
+        firsts, best, arg = c
+        i = jnp.argmin(firsts).astype(jnp.int32)
+        km, k = i // n, i % n
+        bk = lax.dynamic_index_in_dim(best, km, 0, keepdims=False)
+        ak = lax.dynamic_index_in_dim(arg, km, 0, keepdims=False)
+        tk = lax.dynamic_index_in_dim(lax.dynamic_index_in_dim(tn, km, 0, keepdims=False), k, 0, keepdims=False)
+        need = jnp.any(tk <= bk)
+
+        def run():
+            qr = tuple(lax.dynamic_index_in_dim(x, km, 0, keepdims=True) for x in q)  # (1, R)
+            ck = {key: lax.dynamic_index_in_dim(lax.dynamic_index_in_dim(v, km, 0, keepdims=False), k, 0,
+                                                keepdims=False) for key, v in chunks.items()}
+            mk = jnp.min(pair(*qr, _col(ck)), axis=0)
+            better = mk < bk
+            return (lax.dynamic_update_index_in_dim(best, jnp.where(better, mk, bk), km, 0),
+                    lax.dynamic_update_index_in_dim(arg, jnp.where(better, k, ak), km, 0))
+
+        best, arg = lax.cond(need, run, lambda: (best, arg))
+        return firsts.at[i].set(jnp.inf), best, arg
+
+    init = (firsts, jnp.full((kk, r), jnp.inf, dt), jnp.full((kk, r), -1, jnp.int32))
+    _, best, arg = lax.while_loop(lambda c: jnp.min(c[0]) < jnp.inf, body, init)
+    pos = jax.vmap(lambda ch, a, qq: _resolve(pair, ch, a, qq, fc))(chunks, arg, q)
+    return best, pos
+
+
+def _batched_dense(mesh: RayMesh, o, d, t_min, t_max, active):
+    """As ``_batched_loop`` without a loop: every face of every chunk that the loop
+    would visit, then the loop's tie rule (the first chunk in entry order, then
+    the lowest face in it). For devices where a loop step costs more than a chunk."""
+    chunks = mesh.chunks
+    fc = next(iter(chunks.values())).shape[2]
+
+    def pair(ox, oy, oz, dx, dy, dz, mx, my, mz, f):
+        return _pair_ray(ox, oy, oz, dx, dy, dz, mx, my, mz, t_min, t_max, f)
+
+    def one(m, ob, db, act):
+        tn, first, any_hit = _ray_entries(m, ob, db, t_min, t_max)
+        any_hit = any_hit & act
+        q = _ray_query(ob, db)
+        qr = tuple(x[None, None, :] for x in q)  # (1, 1, R)
+        cm = jnp.min(pair(*qr, {k: v[:, :, None] for k, v in m.chunks.items()}), axis=1)  # (n, R)
+        visited = any_hit & (first < jnp.inf)  # (n,): the chunks the loop visits
+        cm = jnp.where(visited[:, None], cm, jnp.inf)
+        best = jnp.min(cm, axis=0)  # (R,)
+        tied = (cm == best[None, :]) & (best < jnp.inf)[None, :]
+        key = jnp.where(tied, first[:, None], jnp.inf)
+        kmin = jnp.min(key, axis=0)
+        win = tied & (first[:, None] == kmin[None, :])
+        arg = jnp.where(best < jnp.inf, jnp.argmax(win, axis=0).astype(jnp.int32), -1)
+        return best, _resolve(pair, m.chunks, arg, q, fc)
+
+    return jax.vmap(one)(mesh, o, d, active)
+
+
+@functools.partial(jax.jit, static_argnames=("method",))
+def _ray_batched_impl(origins, directions, mesh, active, t_min, t_max, *, method):
+    dt = mesh.lo.dtype
+    o, d, ok = _clean_rays(origins, directions, dt)
+    t_min, t_max = jnp.asarray(t_min, dt), jnp.asarray(t_max, dt)
+    t, pos = (_batched_loop if method == "loop" else _batched_dense)(mesh, o, d, t_min, t_max, active)
+    return _ray_result(t, pos, ok & active[:, None], dt)
+
+
+@functools.partial(jax.jit, static_argnames=("fc",))
+def _prepare_impl(triangles, face_mask, *, fc):
+    prep = functools.partial(_ray_prepare, fc=fc, dt=triangles.dtype)
+    return prep(triangles, face_mask) if triangles.ndim == 3 else jax.vmap(prep)(triangles, face_mask)
+
+
+def prepare_ray_mesh(
+    triangles: jax.typing.ArrayLike,
+    face_mask: jax.typing.ArrayLike | None = None,
+    *,
+    face_chunk: int | None = None,
+) -> RayMesh:
+    """Prepare a mesh once for many ray casts (``ray_mesh_intersect_prepared``).
+
+    Does the per-mesh half of ``ray_mesh_intersect`` (clean and chunk the
+    faces, the chunk and mesh boxes, the watertight test's per-face
+    constants, O(F) work on every call there) and returns it as a
+    ``RayMesh`` pytree that stays where it was computed (the default device).
+
+    Args:
+      triangles: (F, 3, 3) float, any frame, metres; the casts run in this
+        dtype. Or (K, F, 3, 3): K meshes at once (one compilation), each
+        prepared alone and stacked as ``stack_ray_meshes`` does (pad
+        smaller meshes with masked faces to a whole number of chunks each:
+        trailing all-masked chunks are empty and never visited).
+      face_mask: (F,) (or (K, F)) bool or None; False faces are ignored.
+      face_chunk: static, faces per chunk (None: 32 on CPU, 256 on GPU), as
+        ``ray_mesh_intersect``'s.
+
+    Returns:
+      ``RayMesh`` with ``ceil(F / fc)`` chunks (at least 1; a leading K axis
+      for stacked input). Casting rays on it gives bit-identical
+      ``RayHit``s to ``ray_mesh_intersect`` with the same triangles, mask
+      and face_chunk (rays in the same dtype). Errors as
+      ``ray_mesh_intersect``.
+    """
+    where = "prepare_ray_mesh"
+    triangles, face_mask = _as(triangles), _as(face_mask)
+    if np.ndim(triangles) == 4:
+        k = np.shape(triangles)[0]
+        nf = _check_triangles(np.empty(np.shape(triangles)[1:], np.float32), None, where)
+        _checks.check_float("triangles", triangles, where)
+        if face_mask is None:
+            face_mask = np.ones((k, nf), bool)
+        elif tuple(np.shape(face_mask)) != (k, nf) or face_mask.dtype != np.bool_:
+            raise ValueError(f"face_mask in {where}: expected a ({k}, {nf}) bool array for (K, F, 3, 3) triangles, "
+                             f"got {face_mask.dtype} {_checks.shape_str(np.shape(face_mask))}")
+    else:
+        nf = _check_triangles(triangles, face_mask, where)
+        face_mask = _full_mask(face_mask, nf)
+    _check_chunk("face_chunk", face_chunk, where)
+    fc, _ = _chunks(face_chunk, None, nf, rays=True)
+    return _prepare_impl(jnp.asarray(triangles), jnp.asarray(face_mask), fc=fc)
+
+
+def stack_ray_meshes(meshes: list[RayMesh]) -> RayMesh:
+    """Stack K prepared meshes of one face chunk size (and dtype) into one
+    ``RayMesh`` with a leading K axis, for ``ray_mesh_intersect_batched``.
+    Meshes with fewer chunks are padded with empty chunks (never visited).
+    ValueError for an empty list or different chunk sizes / dtypes."""
+    if not meshes:
+        raise ValueError("stack_ray_meshes: expected at least one RayMesh, got none")
+    fcs = {next(iter(m.chunks.values())).shape[1] for m in meshes}
+    dts = {m.lo.dtype for m in meshes}
+    if len(fcs) != 1 or len(dts) != 1:
+        raise ValueError(f"stack_ray_meshes: expected one face chunk size and dtype, got {sorted(fcs)} / {dts}")
+    n = max(m.lo.shape[0] for m in meshes)
+    dt = next(iter(dts))
+    big = jnp.finfo(dt).max
+
+    fill = {k: v[0] for k, v in _ray_faces(jnp.zeros((1, 3, 3), dt)).items()}  # what a masked face holds
+
+    def pad(m: RayMesh) -> RayMesh:
+        e = n - m.lo.shape[0]
+        if e == 0:
+            return m
+        return RayMesh({k: jnp.pad(v, ((0, e), (0, 0)), constant_values=fill[k]) for k, v in m.chunks.items()},
+                       jnp.pad(m.lo, ((0, e), (0, 0)), constant_values=big),
+                       jnp.pad(m.hi, ((0, e), (0, 0)), constant_values=-big), m.blo, m.bhi)
+
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *[pad(m) for m in meshes])
+
+
+def _check_prepared(mesh: Any, lead: tuple, where: str) -> None:
+    if not isinstance(mesh, RayMesh):
+        raise TypeError(f"mesh in {where}: expected a RayMesh (prepare_ray_mesh), got {type(mesh).__name__}")
+    if tuple(mesh.lo.shape[:len(lead)]) != lead or mesh.lo.ndim != len(lead) + 2:
+        raise ValueError(f"mesh in {where}: expected chunk boxes of shape {lead + ('n', 3)}, got "
+                         f"{_checks.shape_str(mesh.lo.shape)}")
+
+
+def _check_dtype(origins, directions, mesh, where):
+    dt = _dtype(origins, directions, mesh.lo)
+    if dt != mesh.lo.dtype:
+        raise TypeError(f"origins / directions in {where}: rays of dtype {dt} on a mesh prepared in "
+                        f"{mesh.lo.dtype}; prepare the mesh in {dt}")
+
+
+def ray_mesh_intersect_prepared(
+    origins: jax.typing.ArrayLike,
+    directions: jax.typing.ArrayLike,
+    mesh: RayMesh,
+    *,
+    t_min: float | jax.typing.ArrayLike = 0.0,
+    t_max: float | jax.typing.ArrayLike = math.inf,
+    ray_chunk: int | None = None,
+) -> RayHit:
+    """``ray_mesh_intersect`` on a mesh from ``prepare_ray_mesh`` (no per-call mesh work).
+
+    Args:
+      origins, directions: (R, 3) float rays in the mesh's frame (see
+        ``ray_mesh_intersect``); their dtype must not promote beyond the mesh's.
+      mesh: a single (unstacked) ``RayMesh``.
+      t_min, t_max, ray_chunk: as ``ray_mesh_intersect``.
+
+    Returns ``RayHit(t (R,), face (R,) int32, hit (R,))``, bit-identical to
+    ``ray_mesh_intersect(origins, directions, triangles, face_mask,
+    face_chunk=fc)`` for the prepared triangles. Jitted; jit/vmap-compatible.
+    """
+    where = "ray_mesh_intersect_prepared"
+    origins, directions = _as(origins), _as(directions)
+    r = _check_queries("origins", origins, where)
+    _check_queries("directions", directions, where)
+    if np.shape(directions)[0] != r:
+        raise ValueError(f"directions in {where}: expected shape ({r}, 3) like origins, got "
+                         f"{_checks.shape_str(np.shape(directions))}")
+    _check_prepared(mesh, (), where)
+    _check_dtype(origins, directions, mesh, where)
+    _check_chunk("ray_chunk", ray_chunk, where)
+    _, pc = _chunks(None, ray_chunk, 1, rays=True)
+    dt = mesh.lo.dtype
+    if r == 0:
+        return RayHit(jnp.zeros((0,), dt), jnp.zeros((0,), jnp.int32), jnp.zeros((0,), bool))
+    return _ray_prepared_impl(origins, directions, mesh, t_min, t_max, pc=pc)
+
+
+def ray_mesh_intersect_batched(
+    origins: jax.typing.ArrayLike,
+    directions: jax.typing.ArrayLike,
+    meshes: RayMesh,
+    active: jax.typing.ArrayLike | None = None,
+    *,
+    t_min: float | jax.typing.ArrayLike = 0.0,
+    t_max: float | jax.typing.ArrayLike = math.inf,
+    method: str | None = None,
+) -> RayHit:
+    """Rays against K prepared meshes in one call: mesh k gets its own R rays.
+
+    Args:
+      origins, directions: (K, R, 3) float; row k in mesh k's frame, metres
+        (as ``ray_mesh_intersect``). Each mesh's R rays are one block (cull
+        best when they form a compact bundle, e.g. the jaws of a few grasps).
+      meshes: a ``stack_ray_meshes`` stack of K ``RayMesh``.
+      active: (K,) bool or None (all): an inactive mesh's rays hit nothing and
+        cost no loop steps (padding slots of a fixed K capacity).
+      t_min, t_max: scalars, as ``ray_mesh_intersect``.
+      method: "loop" (one culling loop over all K meshes' chunks, each
+        mesh's in its own entry order: the work of K separate casts in one
+        call), "dense" (every face of every chunk the loop would visit, no
+        loop: for devices where a loop step costs more than a chunk), or
+        None: "loop" on CPU, "dense" elsewhere.
+
+    Returns:
+      ``RayHit`` of (K, R) arrays, either method bit-identical to
+      ``ray_mesh_intersect_prepared(origins[k], directions[k], meshes[k],
+      ray_chunk >= R)`` for each k (same t, same face: the tie rule, first
+      chunk in entry order then the lowest face index, is reproduced).
+      Jitted (``method`` static).
+    """
+    where = "ray_mesh_intersect_batched"
+    origins, directions = _as(origins), _as(directions)
+    os_, ds_ = tuple(np.shape(origins)), tuple(np.shape(directions))
+    if len(os_) != 3 or os_[2] != 3 or ds_ != os_:
+        raise ValueError(f"origins / directions in {where}: expected two (K, R, 3) arrays, got "
+                         f"{_checks.shape_str(os_)} and {_checks.shape_str(ds_)}")
+    _checks.check_float("origins", origins, where)
+    _checks.check_float("directions", directions, where)
+    _check_prepared(meshes, (os_[0],), where)
+    _check_dtype(origins, directions, meshes, where)
+    if method is None:
+        method = "loop" if jax.default_backend() == "cpu" else "dense"
+    if method not in ("loop", "dense"):
+        raise ValueError(f"method in {where}: expected 'loop', 'dense' or None, got {method!r}")
+    active = np.ones((os_[0],), bool) if active is None else _checks.check_mask(active, os_[0], "active", where)
+    dt = meshes.lo.dtype
+    if os_[1] == 0:
+        return RayHit(jnp.zeros(os_[:2], dt), jnp.zeros(os_[:2], jnp.int32), jnp.zeros(os_[:2], bool))
+    return _ray_batched_impl(origins, directions, meshes, active, t_min, t_max, method=method)
 
 
 def ray_mesh_intersect(

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 import trimesh
@@ -143,7 +144,7 @@ def test_nms_drops_near_duplicate(box):
 
 def test_no_recompile_within_bucket(box):
     _one_box(box, [_top_grasp(0.9, 0.07, 0.02)] * 3)
-    fns = [getattr(E, n) for n in ("_select_collide", "_precision", "_mesh_mu") if hasattr(E, n)]
+    fns = [getattr(E, n) for n in ("_select_collide", "_precision", "_mesh_mu_batched") if hasattr(E, n)]
     fns = [f for f in fns if hasattr(f, "_cache_size")]
     assert fns and E._select_collide in fns  # the jitted stages of eval_frame
     sizes = [f._cache_size() for f in fns]
@@ -499,3 +500,42 @@ def test_padded_inputs_and_jax_arrays_equal_lists(box):
     np.testing.assert_array_equal(got.object_index, ref.object_index)
     np.testing.assert_allclose(got.precision, ref.precision)
     assert ref.num_kept == 2 and ref.scores[0] == pytest.approx(0.2) and ref.object_index.tolist()[:2] == [0, 1]
+
+
+def test_mesh_score_fn_equals_per_object_casts(box):
+    """The prepared, batched scorer (all objects in one call) gives bit-identical scores to
+    one unprepared ``kernels.contacts`` cast per object (``_mesh_mu``, the previous path)."""
+    _, tri = box
+    rng = np.random.default_rng(3)
+    tris = [np.asarray(tri, np.float32), np.asarray(tri, np.float32) * np.float32(1.6),
+            np.asarray(_box(0.015)[1], np.float32)]
+    m = 40
+    oi = rng.integers(-1, 3, m).astype(np.int32)
+    oi[oi == 2] = 0  # object 2 has no grasp: an inactive slot
+    g = np.zeros((m, 17), np.float32)
+    half = np.where(oi == 1, 1.6 * HALF, HALF)
+    g[:, 0] = rng.random(m)
+    g[:, 1] = rng.uniform(0.03, 0.1, m)  # some too narrow: a jaw starts inside, -1
+    g[:, 3] = rng.uniform(0.005, 0.03, m)
+    for i in range(m):  # top-down (approach -z), jaw axis turned in the xy plane: friction bins vary
+        th = rng.uniform(0, np.pi)
+        a, y = np.array([0.0, 0.0, -1.0]), np.array([np.cos(th), np.sin(th), 0.0])
+        g[i, 4:13] = np.stack([a, y, np.cross(a, y)], 1).ravel()
+    g[:, 13:16] = np.c_[rng.uniform(-0.3, 0.3, (m, 2)) * half[:, None], half]
+    got = E.mesh_score_fn(tris)(g, oi)
+    np.testing.assert_array_equal(E.mesh_score_fn(tris, ray_method="dense")(g, oi), got)  # the GPU form
+    np.testing.assert_array_equal(E.mesh_score_fn(tris, ray_method="loop")(g, oi), got)
+    fc = E._default_face_chunk()
+    ref = np.full((m,), -1.0, np.float32)
+    for k in np.unique(oi[oi >= 0]):
+        t = tris[k]
+        cap = max(1024, 1 << (len(t) - 1).bit_length())
+        tp = np.zeros((cap, 3, 3), np.float32)
+        tp[:len(t)] = t
+        rows = np.flatnonzero(oi == k)
+        sub = g[np.concatenate([rows, np.full(E._row_bucket(len(rows)) - len(rows), rows[0])])]
+        mu = E._mesh_mu(jnp.asarray(tp), jnp.asarray(np.arange(cap) < len(t)), jnp.asarray(sub), mu_bins=MU,
+                        face_chunk=fc)
+        ref[rows] = np.asarray(mu)[:len(rows)]
+    assert (ref > 0).sum() >= 5 and (ref == -1).sum() >= 5
+    np.testing.assert_array_equal(got, ref)

@@ -588,3 +588,80 @@ def test_tile_order_is_a_tiled_permutation_and_keeps_ray_results():
     np.testing.assert_array_equal(np.asarray(got.face), np.asarray(ref.face)[order])
     with pytest.raises(ValueError, match="tile"):
         M.tile_order(4, 4, 0)
+
+
+# ---------------------------------------------------------------- prepared / batched rays
+
+
+def _ray_bundles(rng, tris, k, r=24):
+    """r rays of a compact bundle through mesh k's box, plus (on the box) rays through a shared diagonal."""
+    lo, hi = tris.reshape(-1, 3).min(0), tris.reshape(-1, 3).max(0)
+    c = lo + (hi - lo) * rng.uniform(0.2, 0.8, size=(r, 3))
+    d = rng.normal(size=(r, 3)) * 0.5 * np.max(hi - lo)
+    return (c - d).astype(np.float32), (2 * d).astype(np.float32)
+
+
+def test_prepared_and_batched_rays_are_bit_identical(torus, box_tris):
+    """prepare_ray_mesh + ray_mesh_intersect_prepared == ray_mesh_intersect, and
+    ray_mesh_intersect_batched (loop and dense) == per-mesh prepared casts: same t and
+    the same face, also on exact ties (a ray through the shared diagonal of two faces)."""
+    rng = np.random.default_rng(23)
+    half, box = box_tris
+    meshes = [torus[1], box, random_triangles(rng, 300).astype(np.float32) * 0.05]
+    masks = [None, None, rng.random(300) > 0.2]
+    rays = [_ray_bundles(rng, t, k) for k, t in enumerate(meshes)]
+    # ties: straight down through the top face's centre (both top triangles hit at the same t)
+    o_tie = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, -1.0]], np.float32)
+    d_tie = np.array([[0.0, 0.0, -2.0], [0.0, 0.0, 2.0]], np.float32)
+    rays[1] = (np.concatenate([o_tie, rays[1][0][2:]]), np.concatenate([d_tie, rays[1][1][2:]]))
+    for fc in (None, 1, 4, 12):  # None: the backend's default, clamped to the box's 12 faces
+        prepared, refs = [], []
+        for t, m, (o, d) in zip(meshes, masks, rays):
+            ref = M.ray_mesh_intersect(o, d, t, m, t_min=0.0, t_max=1.0, face_chunk=fc)
+            pm = M.prepare_ray_mesh(t, m, face_chunk=fc)
+            got = M.ray_mesh_intersect_prepared(o, d, pm, t_min=0.0, t_max=1.0)
+            for a, b in zip(ref, got):
+                np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+            prepared.append(pm)
+            refs.append(ref)
+        assert np.asarray(refs[1].hit[:2]).all() and np.asarray(refs[0].hit).sum() > 5
+        if fc is None:
+            continue
+        stacked = M.stack_ray_meshes(prepared)  # different chunk counts: padded with empty chunks
+        fmax = max(len(t) for t in meshes)  # the same stack from one (K, F, 3, 3) preparation
+        tri_all = np.zeros((3, fmax, 3, 3), np.float32)
+        mask_all = np.zeros((3, fmax), bool)
+        for k, (t, m) in enumerate(zip(meshes, masks)):
+            tri_all[k, :len(t)] = t
+            mask_all[k, :len(t)] = True if m is None else m
+        at_once = M.prepare_ray_mesh(tri_all, mask_all, face_chunk=fc)
+        for a, b in zip(jax.tree_util.tree_leaves(stacked), jax.tree_util.tree_leaves(at_once)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        o, d = np.stack([x[0] for x in rays]), np.stack([x[1] for x in rays])
+        for method in ("loop", "dense"):
+            got = M.ray_mesh_intersect_batched(o, d, stacked, t_min=0.0, t_max=1.0, method=method)
+            for k, ref in enumerate(refs):
+                for a, b in zip(ref, got):
+                    np.testing.assert_array_equal(np.asarray(a), np.asarray(b)[k])
+            off = M.ray_mesh_intersect_batched(o, d, stacked, np.array([True, False, True]), t_min=0.0, t_max=1.0,
+                                               method=method)
+            assert not np.asarray(off.hit[1]).any() and np.all(np.asarray(off.face[1]) == -1)
+            np.testing.assert_array_equal(np.asarray(off.face[0]), np.asarray(refs[0].face))
+
+
+def test_prepared_rays_bad_input(box_tris):
+    _, box = box_tris
+    pm = M.prepare_ray_mesh(box)
+    o = np.zeros((4, 3), np.float32)
+    with pytest.raises(TypeError, match="RayMesh"):
+        M.ray_mesh_intersect_prepared(o, o, box)
+    if jax.config.jax_enable_x64:  # float64 rays on a float32 mesh
+        with pytest.raises(TypeError, match="prepare the mesh"):
+            M.ray_mesh_intersect_prepared(o.astype(np.float64), o.astype(np.float64), pm)
+    with pytest.raises(ValueError, match=r"\(K, R, 3\)"):
+        M.ray_mesh_intersect_batched(o, o, M.stack_ray_meshes([pm]))
+    with pytest.raises(ValueError, match="method"):
+        M.ray_mesh_intersect_batched(o[None], o[None], M.stack_ray_meshes([pm]), method="bvh")
+    with pytest.raises(ValueError, match="chunk"):
+        M.stack_ray_meshes([pm, M.prepare_ray_mesh(box, face_chunk=2)])
+    assert M.ray_mesh_intersect_prepared(o[:0], o[:0], pm).t.shape == (0,)

@@ -42,9 +42,11 @@ top-50) and collision in one call, then force closure, then precision. Grasp
 count (>= 64), object count (>= 16), model points and the table points near
 the objects (>= 4096 each) are padded to powers of two (masked), so the
 frames of a scene, and scenes of a split, share a handful of compilations.
-The default force-closure step jits one ray cast per object mesh (on that
-object's grasps only). ``eval_scene`` keeps each object's model points,
-triangles and SDF (and the scene's scorer) in memory across calls.
+The default force-closure step is one jitted ray cast per frame for all
+objects, each on its own grasps only, against meshes prepared once per scene
+(``mesh_score_fn``). ``eval_scene`` keeps each object's model points,
+triangles and SDF (and the scene's scorer, with its prepared meshes on the
+device) in memory across calls.
 Speed: ``bench/bench_eval.py``.
 """
 
@@ -63,6 +65,7 @@ from jaxgrasp import _checks
 from jaxgrasp.grasp import GRASP_ARRAY_LEN, load_dump
 from jaxgrasp.kernels.collision import gripper_collision
 from jaxgrasp.kernels import contacts
+from jaxgrasp.kernels import mesh as mesh_kernels
 from jaxgrasp.kernels.nms import grasp_nms
 
 __all__ = [
@@ -287,7 +290,8 @@ def precision_table(scores: Any, valid: Any | None = None, mu_bins: Sequence[flo
 @functools.partial(jax.jit, static_argnames=("mu_bins", "face_chunk"))
 def _mesh_mu(tri, face_mask, grasps, *, mu_bins, face_chunk=None):
     """(M,) smallest holding mu bin or -1 for object-frame (M, 17) grasps on one mesh:
-    ``kernels.contacts`` (the same contacts and force closure as the dense labels)."""
+    ``kernels.contacts`` (the same contacts and force closure as the dense labels).
+    The unprepared one-mesh form of ``_mesh_mu_batched`` (its reference in the tests)."""
     m = grasps.shape[0]
     rot = grasps[:, 4:13].reshape(m, 3, 3)
     jc = contacts.jaw_contacts(tri, grasps[:, 13:16], rot, grasps[:, 3], face_mask=face_mask, widths=grasps[:, 1],
@@ -307,7 +311,8 @@ def _row_bucket(n: int) -> int:
 
 
 def mesh_score_fn(triangles: Sequence[Any] | Any, face_mask: Any | None = None,
-                  mu_bins: Sequence[float] = MU_BINS, *, face_chunk: int | None = None) -> ScoreFn:
+                  mu_bins: Sequence[float] = MU_BINS, *, face_chunk: int | None = None,
+                  ray_method: str | None = None) -> ScoreFn:
     """The default force-closure step: exact jaw contacts on the model meshes.
 
     For a grasp (model frame of its object) with origin t, rotation R, depth
@@ -331,14 +336,22 @@ def mesh_score_fn(triangles: Sequence[Any] | Any, face_mask: Any | None = None,
       face_chunk: faces per culling chunk of ``kernels.mesh.ray_mesh_intersect``
         (a speed knob; the contacts do not depend on it); None: 1024 on CPU,
         the kernel's default elsewhere.
+      ray_method: ``kernels.mesh.ray_mesh_intersect_batched``'s ``method``
+        ("loop" / "dense"; None: loop on CPU, dense elsewhere). A speed knob:
+        both give the same contacts.
 
     Returns:
       ``score_fn(grasps_obj (M, 17), object_index (M,)) -> (M,) float32``
-      (numpy). One jitted ray cast per object that has a grasp, on that
-      object's rows only (padded to a power of two >= 16); meshes are padded
-      to a power-of-two face count (>= 1024, masked) so they share
-      compilations. ValueError for bad shapes, TypeError for non-float
-      triangles.
+      (numpy). The meshes are prepared here once (``kernels.mesh.prepare_ray_mesh``:
+      each padded to a power-of-two face count >= 1024, masked, its chunk
+      boxes and per-face constants computed) and kept on the device, stacked
+      (K padded to a power of two with empty meshes). Each call is one jitted
+      cast for all objects (``kernels.mesh.ray_mesh_intersect_batched``: the
+      culling loop on CPU, the dense form elsewhere), object k's rows only in
+      its slot (padded by repeating its first row to a power of two >= 16):
+      one upload of the rows, one download of the scores. Bit-identical to one
+      ``kernels.contacts.jaw_contacts`` cast per object (``_mesh_mu``).
+      ValueError for bad shapes, TypeError for non-float triangles.
     """
     where = "mesh_score_fn"
     if isinstance(triangles, (list, tuple)):
@@ -368,39 +381,91 @@ def mesh_score_fn(triangles: Sequence[Any] | Any, face_mask: Any | None = None,
     bins = tuple(float(m) for m in mu_bins)
     if list(bins) != sorted(bins) or not bins:
         raise ValueError(f"mu_bins in {where}: expected increasing values, got {bins}")
-    # pad each mesh to a power-of-two face count (masked) so meshes share compilations
-    padded, pmasks = [], []
-    for t, m in zip(tris, masks):
-        f = t.shape[0]
-        cap = max(1024, 1 << (f - 1).bit_length())
-        tp = np.zeros((cap, 3, 3), np.float32)
-        tp[:f] = np.asarray(t, np.float32)
-        mp = np.zeros((cap,), bool)
-        mp[:f] = True if m is None else np.asarray(m)
-        padded.append(jnp.asarray(tp))
-        pmasks.append(jnp.asarray(mp))
-    tris, masks = padded, pmasks
-
+    if ray_method not in (None, "loop", "dense"):
+        raise ValueError(f"ray_method in {where}: expected 'loop', 'dense' or None, got {ray_method!r}")
+    method = ray_method or ("loop" if jax.default_backend() == "cpu" else "dense")
     fc = _default_face_chunk() if face_chunk is None else int(face_chunk)
+    # prepared once here, kept on the device: each mesh padded to a power-of-two face count (>= 1024,
+    # masked) and cut into its ray-casting chunks, the K meshes stacked (K padded to a power of two
+    # with empty meshes) so that a frame is one jitted call and scenes share compilations
+    kc = 1 << max(0, len(tris) - 1).bit_length()
+    fmax = max(max(1024, 1 << (t.shape[0] - 1).bit_length()) for t in tris)
+    tri_all = np.zeros((kc, fmax, 3, 3), np.float32)
+    mask_all = np.zeros((kc, fmax), bool)
+    for k, (t, m) in enumerate(zip(tris, masks)):
+        tri_all[k, :t.shape[0]] = np.asarray(t, np.float32)
+        mask_all[k, :t.shape[0]] = True if m is None else np.asarray(m)
+    # one jitted preparation for all K (a padded mesh's trailing all-masked chunks are empty, so
+    # each slot equals that mesh prepared alone at its own power-of-two face count)
+    stacked = mesh_kernels.prepare_ray_mesh(tri_all, mask_all, face_chunk=fc)
+    tri_dev = jnp.asarray(tri_all)
+    nk = len(tris)
 
     def score_fn(grasps_obj, object_index):
         g = np.asarray(grasps_obj, np.float32)
         oi = np.asarray(object_index)
         out = np.full((g.shape[0],), -1.0, np.float32)
-        pending = []
-        for k in np.unique(oi[oi >= 0]).tolist():
-            if k >= len(tris):
-                raise ValueError(f"score_fn: object index {k} but only {len(tris)} meshes were given")
-            # only object k's rows (a ray cast's cost grows with the rows of its block; rows are
-            # independent), padded by repeating the first one to a bucketed count
-            rows = np.flatnonzero(oi == k)
-            sub = g[np.concatenate([rows, np.full(_row_bucket(len(rows)) - len(rows), rows[0])])]
-            pending.append((rows, _mesh_mu(tris[k], masks[k], jnp.asarray(sub), mu_bins=bins, face_chunk=fc)))
-        for rows, mu in pending:  # dispatched all first: the device works while the host waits
-            out[rows] = np.asarray(mu)[:len(rows)]
+        objs = np.unique(oi[oi >= 0]).tolist()
+        if not objs:
+            return out
+        if objs[-1] >= nk:
+            raise ValueError(f"score_fn: object index {objs[-1]} but only {nk} meshes were given")
+        # each object's rows (a ray cast's cost grows with the rows of its block; rows are independent),
+        # padded by repeating its first one to a bucketed count; all objects in one call
+        rows = [np.flatnonzero(oi == k) for k in range(nk)]
+        r = _row_bucket(max(len(x) for x in rows))
+        sub = np.zeros((kc, r, g.shape[1]), np.float32)
+        active = np.zeros((kc,), bool)
+        for k in objs:
+            x = rows[k]
+            sub[k] = g[np.concatenate([x, np.full(r - len(x), x[0])])]
+            active[k] = True
+        mu = np.asarray(_mesh_mu_batched(stacked, tri_dev, jnp.asarray(sub), jnp.asarray(active), mu_bins=bins,
+                                         method=method))
+        for k in objs:
+            out[rows[k]] = mu[k, :len(rows[k])]
         return out
 
     return score_fn
+
+
+@functools.partial(jax.jit, static_argnames=("mu_bins", "method"))
+def _mesh_mu_batched(meshes, tris, grasps, active, *, mu_bins, method):
+    """(K, R) smallest holding mu bin or -1 for object-frame grasps (K, R, 17), row k on
+    prepared mesh k (``tris`` (K, F, 3, 3) its padded triangles): ``_mesh_mu`` (the jaw
+    contacts of ``kernels.contacts.jaw_contacts``) for all objects in one call."""
+    kk, r = grasps.shape[:2]
+    dt = jnp.float32
+    rot = grasps[..., 4:13].reshape(kk, r, 3, 3)
+    centers, depths, w = grasps[..., 13:16], grasps[..., 3], grasps[..., 1]
+    half = jnp.where(jnp.isfinite(w) & (w > 0), 0.5 * w, 0)[..., None]  # 0: zero direction, no hit
+    c = centers + depths[..., None] * rot[..., :, 0]
+    y = rot[..., :, 1]
+    y = y / jnp.maximum(jnp.linalg.norm(y, axis=-1, keepdims=True), jnp.finfo(dt).tiny)
+    # per object (R, 2): jaw 1 then jaw 2 of the same grasp side by side, directions scaled to w / 2
+    origins = jnp.stack([c - half * y, c + half * y], axis=2).reshape(kk, 2 * r, 3)
+    dirs = jnp.stack([half * y, -half * y], axis=2).reshape(kk, 2 * r, 3)
+    ray = mesh_kernels.ray_mesh_intersect_batched(origins, dirs, meshes, active, t_min=0.0, t_max=1.0, method=method)
+
+    def unit_normals(tri, face):
+        t = tri[jnp.maximum(face, 0)]  # (R, 3, 3)
+        n = jnp.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+        ln = jnp.linalg.norm(n, axis=-1, keepdims=True)
+        return jnp.where((face >= 0)[:, None] & (ln > 0), n / jnp.where(ln > 0, ln, 1), 0)
+
+    n = jax.vmap(unit_normals)(tris, ray.face)
+    entering = jnp.sum(n * dirs, axis=-1) < 0
+    hit = ray.hit
+    inside = hit & ~entering
+    tt = jnp.where(hit, ray.t, 0)
+    pts = jnp.where(hit[..., None], origins + tt[..., None] * dirs, jnp.repeat(c, 2, axis=1))
+    pts, n, hit, inside = (a.reshape(kk * r, 2, *a.shape[2:]) for a in (pts, n, hit, inside))
+    p1, p2 = pts[:, 0], pts[:, 1]
+    dist = jnp.linalg.norm(p2 - p1, axis=-1)
+    good = hit & ~inside
+    valid = good[:, 0] & good[:, 1] & (dist > 0)
+    mu = contacts.force_closure_mu(p1, p2, n[:, 0], n[:, 1], valid, mu_bins=mu_bins).mu
+    return mu.reshape(kk, r)
 
 
 # ---------------------------------------------------------------------------
@@ -619,6 +684,8 @@ def _nbytes(x: Any) -> int:
         return sum(_nbytes(c) for c in cells if not callable(c))
     if isinstance(x, (list, tuple)):
         return sum(_nbytes(v) for v in x)
+    if isinstance(x, dict):  # e.g. a prepared mesh's per-face constants
+        return sum(_nbytes(v) for v in x.values())
     return int(getattr(x, "nbytes", 0) or 0)
 
 
