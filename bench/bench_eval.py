@@ -132,6 +132,9 @@ def main(argv=None) -> int:
     ap.add_argument("--small", action="store_true", help="a seconds-long run (one scene, 4 frames, 2 repeats)")
     ap.add_argument("--repeats", type=int, default=None, help="warm passes for the median (default 3; --small 2)")
     ap.add_argument("--no-uncached", action="store_true", help="skip the cache=False row")
+    ap.add_argument("--ray-methods", default="",
+                    help="also the mesh scorer with these kernels.mesh ray methods (e.g. loop,dense; via "
+                         "$JAXGRASP_RAY_METHOD), each checked for identical precision tables against the default")
     ap.add_argument("--referee-python", default=REFEREE_PY, help="python of a venv with graspnetAPI 1.2.11")
     ap.add_argument("--referee-worker", help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
@@ -205,11 +208,15 @@ def main(argv=None) -> int:
     scorers = ("mesh", "sdf") if a.score == "both" else (a.score,)
     if "sdf" in scorers:  # sdf first: it is graspnetAPI's scorer
         scorers = ("sdf",) + tuple(s for s in scorers if s != "sdf")
+    methods = [m for m in a.ray_methods.split(",") if m]
+    tables = {}  # scorer -> the first row's precision tables
     for sc in scorers:
-        variants = [(True, f"jaxgrasp eval_scene {sc}")]
+        variants = [(True, f"jaxgrasp eval_scene {sc}", None)]
         if not a.no_uncached:
-            variants.append((False, f"jaxgrasp eval_scene {sc} cache=False"))
-        for cache, name in variants:
+            variants.append((False, f"jaxgrasp eval_scene {sc} cache=False", None))
+        if sc == "mesh":
+            variants += [(True, f"jaxgrasp eval_scene mesh ray={m}", m) for m in methods]
+        for cache, name, method in variants:
             holder = {}
 
             def fn(sc=sc, cache=cache, holder=holder):
@@ -218,11 +225,24 @@ def main(argv=None) -> int:
 
             if cache:
                 E._cache.clear()
+            old_env = os.environ.pop("JAXGRASP_RAY_METHOD", None)
+            if method:
+                os.environ["JAXGRASP_RAY_METHOD"] = method
             try:
                 first, med = time_case(Case(group, name, fn, nf), repeats=repeats, min_time_s=0.0)
             except Exception as e:  # keep the other rows
                 print(f"FAILED {name}: {type(e).__name__}: {str(e)[:300]}")
                 continue
+            finally:
+                os.environ.pop("JAXGRASP_RAY_METHOD", None)
+                if old_env is not None:
+                    os.environ["JAXGRASP_RAY_METHOD"] = old_env
+            if method:
+                same = all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(holder["p"], tables[sc]))
+                print(f"check mesh ray={method} vs the default: precision tables "
+                      f"{'identical' if same else 'DIFFER'} on {nf} frames")
+            else:
+                tables.setdefault(sc, holder["p"])
             base = results[0].median_s if results else med
             results.append(Result(group, name, first, med, nf / med, base / med))
             aps[name] = float(np.mean(holder["p"]))

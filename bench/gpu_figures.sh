@@ -21,10 +21,12 @@ if [[ " ${steps[*]} " =~ \ (eval|train|msgeo)\  ]] && [ ! -f "$ROOT/synth_summar
 fi
 for s in "${steps[@]}"; do
     case "$s" in
-        fps)  # issue 3: FPS on the GPU (target < 2.5 ms), the pruned Pallas kernel and its sweep; rows print as measured
-            JAXGRASP_FPS_SWEEP=1 timeout "${LIMIT_FPS:-${LIMIT:-300}}" python bench/kernels.py --repeats 10 --only sampling ;;
+        fps)  # issue 3: FPS on the GPU (target < 2.5 ms), the Pallas variants (SWEEP=1: the parameter sweep too,
+            # whose exactness checks alone took > 330 s on an H200); rows print as measured
+            JAXGRASP_FPS_SWEEP="${SWEEP:-}" timeout "${LIMIT_FPS:-${LIMIT:-300}}" python bench/kernels.py --repeats 10 --only sampling ;;
         eval)  # issue 6: evaluation frames/s (target: a 90 x 256 split in < 5 min = 77 frames/s)
-            timeout "${LIMIT_EVAL:-400}" python bench/bench_eval.py --root "$ROOT" --make-dump baseline --score both ;;
+            timeout "${LIMIT_EVAL:-400}" python bench/bench_eval.py --root "$ROOT" --make-dump baseline --score both \
+                --ray-methods loop,dense ;;
         train)  # issue 8: samples/s (> 50), latency per frame (< 30 ms), parameters
             timeout "${LIMIT_TRAIN:-500}" python bench/bench_train.py --root "$ROOT" --workers 8 ;;
         msgeo)  # issue 9: latency of base vs MSGeoGrasp on the same card (paper: +2.3% to +6.0%)
@@ -51,6 +53,7 @@ for s in "${steps[@]}"; do
                 extra=("data.synth_variant=$S")
                 [ -n "${EPOCHS:-}" ] && extra+=("train.epochs=$EPOCHS")
                 [ "$row" = msgeo ] && extra+=("train.init_from=$JAXGRASP_CACHE/runs/t3-$S-${EPOCHS:-paper}-ms")
+                [ "$row" != base ] && extra+=("eval.references=()")  # baseline / oracle: once, with the base row
                 left=$((end - SECONDS)); [ "$left" -lt 60 ] && { echo "$row: no time left"; break; }
                 timeout "$left" python -m jaxgrasp.train --config "configs/msgeograsp.py:$row-gpu" \
                     --workdir "$W" "${extra[@]}" && touch "$W/DONE"

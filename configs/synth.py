@@ -56,7 +56,8 @@ def get_config(variant: str = "") -> ml_collections.ConfigDict:
     c.settle_attempts = 4  # new placement seeds for a scene that does not settle cleanly
     c.workers = 2  # scene processes (settle + render + write)
     c.label_devices = "auto"  # grasp / collision labels: "workers" (in the scene processes, on their CPU),
-    #   "devices" (this process, one thread per local JAX device: GPUs), "auto" (devices on an accelerator)
+    #   "devices" (this process, threads on each local JAX device: GPUs), "auto" (devices on an accelerator)
+    c.label_threads_per_device = 2  # label tasks at once on one device (one's host work overlaps the other's device work)
     # dense grasp labels (grasp_label/, per object) and scene collision labels (collision_label/)
     c.labels = True
     c.label_spacing = 0.005  # m, grasp points on each surface (labels.surface_points voxel), ~GraspNet's density

@@ -392,19 +392,23 @@ def make_scene(root: str, plan: ScenePlan, cfg_dict: dict) -> dict[str, Any]:
             "noise_s": t_noise, "write_s": t_write, "wall_s": time.perf_counter() - t0}
 
 
-_NOT_IN_MANIFEST = ("workers", "label_devices")
+_NOT_IN_MANIFEST = ("workers", "label_devices", "label_threads_per_device")
 """Config fields that choose where the work runs, not what is written: a root made with other
 values of them is the same dataset (and resumes)."""
 
 
 def _label_devices(cfg) -> list | None:
-    """The JAX devices the label tasks run on in this process (one thread each), or None = in the
-    worker processes (on their CPU). ``cfg.label_devices``: "workers", "devices" (every local
-    device: several GPUs, or the CPU devices of --xla_force_host_platform_device_count), "auto"
-    (devices when JAX's default backend is an accelerator)."""
+    """The JAX devices the label tasks run on in this process (``label_threads_per_device``
+    threads each, default 2), or None = in the worker processes (on their CPU).
+    ``cfg.label_devices``: "workers", "devices" (every local device: several GPUs, or the CPU
+    devices of --xla_force_host_platform_device_count), "auto" (devices when JAX's default
+    backend is an accelerator). ValueError for a bad mode or thread count."""
     mode = cfg.get("label_devices", "auto")
     if mode not in ("auto", "workers", "devices"):
         raise ValueError(f"synth config: label_devices must be 'auto', 'workers' or 'devices', got {mode!r}")
+    per = cfg.get("label_threads_per_device", 2)
+    if isinstance(per, bool) or not isinstance(per, int) or per < 1:
+        raise ValueError(f"synth config: label_threads_per_device must be an int >= 1, got {per!r}")
     if mode == "workers" or not (cfg.labels or cfg.derived):
         return None
     import jax
@@ -415,18 +419,21 @@ def _label_devices(cfg) -> list | None:
 
 
 class _DevicePool:
-    """Threads, one per JAX device; a task runs under ``jax.default_device`` of its thread's device
-    and its result dict gets ``"device"`` (the device's string)."""
+    """Threads, ``per_device`` per JAX device (two overlap one task's host work, the surface
+    sampling, candidate selection and file writes, with the other's device work); a task runs
+    under ``jax.default_device`` of its thread's device and its result dict gets ``"device"``
+    (the device's string)."""
 
-    def __init__(self, devices):
+    def __init__(self, devices, per_device: int = 1):
         import queue
         import threading
 
         self._free: queue.Queue = queue.Queue()
-        for d in devices:
-            self._free.put(d)
+        for _ in range(per_device):
+            for d in devices:
+                self._free.put(d)
         self._local = threading.local()
-        self._ex = futures.ThreadPoolExecutor(len(devices), initializer=self._init,
+        self._ex = futures.ThreadPoolExecutor(len(devices) * per_device, initializer=self._init,
                                               thread_name_prefix="jaxgrasp-label-device")
 
     def _init(self):
@@ -516,7 +523,7 @@ def run(cfg, out: str | os.PathLike, *, overwrite: bool = False, quiet: bool = F
             pool = futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
                                                initializer=_worker_init, initargs=(os.getpid(),))
         if devices:
-            dpool = _DevicePool(devices)
+            dpool = _DevicePool(devices, cfg.get("label_threads_per_device", 2))
 
         def submit(fn, arg):
             if fn in on_dev:

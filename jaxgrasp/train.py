@@ -289,6 +289,10 @@ class _Prefetch:
             self._q.put(("end", None))
         except BaseException as e:  # noqa: BLE001 (re-raised in the consumer)
             self._q.put(("err", e))
+        finally:  # a generator's own clean-up (its thread pools) runs here, in this thread, now
+            close = getattr(it, "close", None)
+            if close is not None:
+                close()
 
     def __iter__(self):
         return self
@@ -329,7 +333,7 @@ class TrainData:
 
     def __init__(self, root: str | os.PathLike, data: ml_collections.ConfigDict, batch_size: int, seed: int):
         from jaxgrasp.data import batches as batches_lib
-        from jaxgrasp.data import derived, graspnet
+        from jaxgrasp.data import derived, econ_targets, graspnet
 
         self.root = graspnet.GraspNetRoot(root)
         self.data = data
@@ -358,6 +362,7 @@ class TrainData:
         if len(set(views.values())) != 1:
             raise ValueError(f"TrainData: the scenes' economic labels disagree on the number of views: {views}")
         self._num_views = next(iter(views.values()))
+        econ_targets.template_view_rotations(self._num_views)  # computed (JAX) here once, not in the worker threads
         self.batch_size, self.seed = int(batch_size), int(seed)
         augment = batches_lib.Augment() if data.augment else None
         self.loader = batches_lib.Loader(

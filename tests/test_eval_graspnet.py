@@ -502,7 +502,7 @@ def test_padded_inputs_and_jax_arrays_equal_lists(box):
     assert ref.num_kept == 2 and ref.scores[0] == pytest.approx(0.2) and ref.object_index.tolist()[:2] == [0, 1]
 
 
-def test_mesh_score_fn_equals_per_object_casts(box):
+def test_mesh_score_fn_equals_per_object_casts(box, monkeypatch):
     """The prepared, batched scorer (all objects in one call) gives bit-identical scores to
     one unprepared ``kernels.contacts`` cast per object (``_mesh_mu``, the previous path)."""
     _, tri = box
@@ -525,6 +525,12 @@ def test_mesh_score_fn_equals_per_object_casts(box):
     got = E.mesh_score_fn(tris)(g, oi)
     np.testing.assert_array_equal(E.mesh_score_fn(tris, ray_method="dense")(g, oi), got)  # the GPU form
     np.testing.assert_array_equal(E.mesh_score_fn(tris, ray_method="loop")(g, oi), got)
+    monkeypatch.setenv("JAXGRASP_RAY_METHOD", "dense")  # the override reaching the trainer's evaluation
+    np.testing.assert_array_equal(E.mesh_score_fn(tris)(g, oi), got)
+    monkeypatch.setenv("JAXGRASP_RAY_METHOD", "fast")
+    with pytest.raises(ValueError, match="JAXGRASP_RAY_METHOD"):
+        E.mesh_score_fn(tris)
+    monkeypatch.delenv("JAXGRASP_RAY_METHOD")
     fc = E._default_face_chunk()
     ref = np.full((m,), -1.0, np.float32)
     for k in np.unique(oi[oi >= 0]):

@@ -229,6 +229,10 @@ def test_labels_spread_over_devices_equal_the_workers(tmp_path):
     cfg.label_devices = "gpus"
     with pytest.raises(ValueError, match="label_devices"):
         synth.run(cfg, tmp_path / "bad", quiet=True)
+    cfg = _cfg("tiny_clean")
+    cfg.label_threads_per_device = 0
+    with pytest.raises(ValueError, match="label_threads_per_device"):
+        synth.run(cfg, tmp_path / "bad2", quiet=True)
 
 
 def test_labels_stage(tmp_path):

@@ -337,8 +337,10 @@ def mesh_score_fn(triangles: Sequence[Any] | Any, face_mask: Any | None = None,
         (a speed knob; the contacts do not depend on it); None: 1024 on CPU,
         the kernel's default elsewhere.
       ray_method: ``kernels.mesh.ray_mesh_intersect_batched``'s ``method``
-        ("loop" / "dense"; None: loop on CPU, dense elsewhere). A speed knob:
-        both give the same contacts.
+        ("loop" / "dense"; None: ``$JAXGRASP_RAY_METHOD`` when set, else loop on
+        CPU, dense elsewhere; the variable reaches the evaluations that the
+        trainer and ``python -m jaxgrasp.evaluate`` run). A speed knob: both give
+        the same contacts.
 
     Returns:
       ``score_fn(grasps_obj (M, 17), object_index (M,)) -> (M,) float32``
@@ -381,8 +383,11 @@ def mesh_score_fn(triangles: Sequence[Any] | Any, face_mask: Any | None = None,
     bins = tuple(float(m) for m in mu_bins)
     if list(bins) != sorted(bins) or not bins:
         raise ValueError(f"mu_bins in {where}: expected increasing values, got {bins}")
+    if ray_method is None:
+        ray_method = os.environ.get("JAXGRASP_RAY_METHOD") or None
     if ray_method not in (None, "loop", "dense"):
-        raise ValueError(f"ray_method in {where}: expected 'loop', 'dense' or None, got {ray_method!r}")
+        raise ValueError(f"ray_method in {where} (or $JAXGRASP_RAY_METHOD): expected 'loop', 'dense' or None, "
+                         f"got {ray_method!r}")
     method = ray_method or ("loop" if jax.default_backend() == "cpu" else "dense")
     fc = _default_face_chunk() if face_chunk is None else int(face_chunk)
     # prepared once here, kept on the device: each mesh padded to a power-of-two face count (>= 1024,
