@@ -379,19 +379,15 @@ class TrainData:
                  ) -> dict[str, np.ndarray]:
         """The training batch of global ``step`` from the loader's ``batch``: the (B, ...) arrays of
         ``_BATCH_KEYS``, sample i's slice filled by ``_sample_targets`` (in ``pool`` when given)."""
+        from jaxgrasp.data import econ_targets
+
         b = self.batch_size
         n = batch["points"].shape[1]
-        k_obj = batch["object_poses"].shape[1]
-        cap, nv = int(self.data.label_capacity), self._num_views
-        out = {
-            "points": np.empty((b, n, 3), np.float32), "point_mask": np.empty((b, n), bool),
-            "objectness": np.empty((b, n), np.int32), "graspness": np.empty((b, n), np.float32),
-            "label_points": np.empty((b, cap, 3), np.float32), "label_mask": np.empty((b, cap), bool),
-            "label_object": np.empty((b, cap), np.int32), "label_vgraspness": np.empty((b, cap, nv), np.float32),
-            "label_angle": np.empty((b, cap, nv), np.int8), "label_depth": np.empty((b, cap, nv), np.int8),
-            "label_score": np.empty((b, cap, nv), np.float32), "label_width": np.empty((b, cap, nv), np.float32),
-            "object_view_rot": np.empty((b, k_obj, nv, 3, 3), np.float32),
-        }
+        out = {"points": np.empty((b, n, 3), np.float32), "point_mask": np.empty((b, n), bool),
+               "objectness": np.empty((b, n), np.int32), "graspness": np.empty((b, n), np.float32)}
+        layout = econ_targets.target_layout(int(self.data.label_capacity), self._num_views,
+                                            batch["object_poses"].shape[1])
+        out.update({k: np.empty((b, *shape), dt) for k, (shape, dt, _) in layout.items()})
         jobs = [(self._sample_targets, step, batch, i, {k: v[i] for k, v in out.items()}) for i in range(b)]
         if pool is None:
             for f, *args in jobs:

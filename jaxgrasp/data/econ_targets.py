@@ -47,7 +47,7 @@ from jaxgrasp.grasp import approach_to_rotation, generate_views
 
 from .derived import EconomicLabels, economic_in_frame
 
-__all__ = ["frame_targets", "template_view_rotations"]
+__all__ = ["frame_targets", "target_layout", "template_view_rotations"]
 
 
 def template_view_rotations(num_views: int = 300) -> np.ndarray:
@@ -62,6 +62,20 @@ def _template_view_rotations(num_views: int) -> np.ndarray:
     r = np.array(approach_to_rotation(-v, np.zeros(num_views, np.float32)), np.float32)
     r.setflags(write=False)
     return r
+
+
+def target_layout(capacity: int, num_views: int, num_objects: int) -> dict[str, tuple[tuple[int, ...], Any, Any]]:
+    """``{key: (shape, dtype, padding value)}`` of ``frame_targets``' arrays for L = capacity,
+    V = num_views, K = num_objects (module docstring; ``object_view_rot``'s padding is the
+    template rotations, None here). A batch stacks them along a leading B axis."""
+    L, nv = int(capacity), int(num_views)
+    return {
+        "label_points": ((L, 3), np.float32, 0), "label_mask": ((L,), np.bool_, False),
+        "label_object": ((L,), np.int32, 0), "label_vgraspness": ((L, nv), np.float32, 0),
+        "label_angle": ((L, nv), np.int8, -1), "label_depth": ((L, nv), np.int8, -1),
+        "label_score": ((L, nv), np.float32, 0), "label_width": ((L, nv), np.float32, 0),
+        "object_view_rot": ((int(num_objects), nv, 3, 3), np.float32, None),
+    }
 
 
 def frame_targets(labels: EconomicLabels, object_poses: Any, object_valid: Any = None, *, capacity: int,
@@ -127,27 +141,19 @@ def frame_targets(labels: EconomicLabels, object_poses: Any, object_valid: Any =
         sel = np.sort(rng.choice(sel, capacity, replace=False)) if rng is not None else sel[:capacity]
     n, L = len(sel), int(capacity)
     tmpl = template_view_rotations(nv)
-    fills = {  # key: (shape, dtype, padding value)
-        "label_points": ((L, 3), np.float32, 0), "label_mask": ((L,), bool, False),
-        "label_object": ((L,), np.int32, 0), "label_vgraspness": ((L, nv), np.float32, 0),
-        "label_angle": ((L, nv), np.int8, -1), "label_depth": ((L, nv), np.int8, -1),
-        "label_score": ((L, nv), np.float32, 0), "label_width": ((L, nv), np.float32, 0),
-        "object_view_rot": ((k_obj, nv, 3, 3), np.float32, None),
-    }
+    fills = target_layout(L, nv, k_obj)
     if out is None:
-        out = {k: np.full(shape, v if v is not None else 0, dt) for k, (shape, dt, v) in fills.items()}
-    else:
-        if not isinstance(out, dict) or set(out) != set(fills):
-            raise ValueError(f"frame_targets: expected out to be a dict with keys {sorted(fills)}, "
-                             f"got {sorted(out) if isinstance(out, dict) else type(out).__name__}")
-        for k, (shape, dt, v) in fills.items():
-            a = out[k]
-            if not isinstance(a, np.ndarray) or a.shape != shape or a.dtype != dt or not a.flags.writeable:
-                raise ValueError(f"frame_targets: expected out[{k!r}] to be a writable {np.dtype(dt).name} array "
-                                 f"of shape {shape}, got {getattr(a, 'dtype', type(a).__name__)} "
-                                 f"{getattr(a, 'shape', '')}")
-            if v is not None:
-                a[...] = v
+        out = {k: np.empty(shape, dt) for k, (shape, dt, _) in fills.items()}
+    elif not isinstance(out, dict) or set(out) != set(fills):
+        raise ValueError(f"frame_targets: expected out to be a dict with keys {sorted(fills)}, "
+                         f"got {sorted(out) if isinstance(out, dict) else type(out).__name__}")
+    for k, (shape, dt, v) in fills.items():
+        a = out[k]
+        if not isinstance(a, np.ndarray) or a.shape != shape or a.dtype != dt or not a.flags.writeable:
+            raise ValueError(f"frame_targets: expected out[{k!r}] to be a writable {np.dtype(dt).name} array "
+                             f"of shape {shape}, got {getattr(a, 'dtype', type(a).__name__)} {getattr(a, 'shape', '')}")
+        if v is not None:
+            a[...] = v
     out["object_view_rot"][...] = tmpl[None]
     if k_obj:
         rot = np.einsum("kij,kvjl->kvil", poses[:, :3, :3], tmpl[posed["view_index"]].astype(np.float64))
