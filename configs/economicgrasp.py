@@ -18,7 +18,7 @@ Variants:
   gpu      the reference sizes trained on the GPU machine on configs/synth.py:medium (100
            training scenes, 1,600 frames; generated into $JAXGRASP_CACHE on first use):
            10 epochs at batch 4 (4,000 steps), 8 loader threads, evaluation of the 30 test
-           scenes' every 8th frame (8 a scene) beside the baseline and the oracle. Resumes
+           scenes' realsense frames (8 a scene) beside the baseline and the oracle. Resumes
            from its workdir: run it again after a time limit until it finishes.
   small    tiny capacities for a CPU smoke run: 2048 points, 64 seeds, a narrow backbone
            (INIT_DIM 8, planes 8-16, 32 output channels), batch 2, 40 steps, XLA
@@ -118,7 +118,7 @@ def get_config(variant: str = "") -> ml_collections.ConfigDict:
         c.train.checkpoint_every = 250
         c.train.log_every = 50
         c.train.progress = False  # a log line every log_every steps instead (logs of time-limited runs)
-        c.eval.ann_stride = 8  # 8 frames of each test scene's 64
+        c.eval.ann_stride = 1  # every frame of the test scenes (medium renders 8 a camera)
     if variant == "demo":
         # half tiny's 2.5 cm label grid: at the reference's 5 mm (made for GraspNet-dense labels) ~1 of 60 seeds
         # a batch is supervised on tiny, at 12.5 mm ~40 (measured: MSGeoGrasp demo AP x100 0.00 -> 0.70)

@@ -12,12 +12,13 @@ Variants:
   tiny   2 + 1 + 1 + 1 scenes of 2-3 objects, 256 views a camera at 320x180,
          SDFs of at most 2^19 nodes, coarse grasp labels (grasp points every
          LABEL_SPACING_TINY m): the CI / README quickstart set.
-  medium the GPU training set (configs/economicgrasp.py:gpu): all 100 training
-         scenes + 10 a test split (100-109, 130-139, 160-169) of 2-6 objects,
-         64 views a camera at 640x360, tiny's SDF size, grasp points every
-         LABEL_SPACING_MEDIUM m, derived labels on every 8th frame (1,600
-         training frames); one worker process a core. Not yet timed whole on
-         the 16-core GPU machine (its first 131 of 550 tasks: 188 s).
+  medium the GPU training set (configs/economicgrasp.py:gpu), made in one GPU
+         session: all 100 training scenes + 10 a test split (100-109, 130-139,
+         160-169) of 2-6 objects at least MIN_THICKNESS_MEDIUM thick (thinner
+         ones lying on the table have no collision-free grasp), 8 views a
+         camera (spread over the same arc as 256) at 640x360, tiny's SDF size,
+         grasp points every LABEL_SPACING_MEDIUM m, derived labels on every
+         frame (1,600 training frames); one worker process a core.
   clean  (suffix, e.g. ``tiny_clean``): the same without depth noise.
 """
 
@@ -29,6 +30,8 @@ LABEL_SPACING_TINY = 0.025
 """m: tiny's grasp-point spacing (coarse: the whole tiny set stays within minutes on 2 CPU cores)."""
 LABEL_SPACING_MEDIUM = 0.01
 """m: medium's grasp-point spacing (its 130 scenes' labels within minutes on one GPU)."""
+MIN_THICKNESS_MEDIUM = 0.025
+"""m: medium's smallest object thickness (synth.object_thickness): 33 seen, 16 similar, 10 novel objects."""
 
 
 def get_config(variant: str = "") -> ml_collections.ConfigDict:
@@ -53,6 +56,7 @@ def get_config(variant: str = "") -> ml_collections.ConfigDict:
     c.sdf_voxel = 0.0  # 0 = GraspNet's rule (largest extent / 90), bounded by sdf_max_cells
     c.sdf_max_cells = 0  # 0 = jaxgrasp.data.sdf.DEFAULT_MAX_CELLS
     c.sdf_padding = 0.1
+    c.min_object_thickness = 0.0  # m: draw only objects at least this thick (synth.object_thickness); 0 = all
     c.settle_attempts = 4  # new placement seeds for a scene that does not settle cleanly
     c.workers = 2  # scene processes (settle + render + write)
     c.label_devices = "auto"  # grasp / collision labels: "workers" (in the scene processes, on their CPU),
@@ -81,11 +85,15 @@ def get_config(variant: str = "") -> ml_collections.ConfigDict:
         c.scenes = ml_collections.ConfigDict({"train": 100, "test_seen": 10, "test_similar": 10, "test_novel": 10})
         c.objects_per_scene = (2, 6)
         c.all_models = False
-        c.num_views = 64  # jaxgrasp.evaluate reads the frames present (graspnetAPI's eval_scene wants 256)
+        c.min_object_thickness = MIN_THICKNESS_MEDIUM
+        # 8 views a camera, all labelled: every rendered frame is a training frame (the
+        # rendering was most of the time at 64); jaxgrasp.evaluate reads the frames present
+        # (graspnetAPI's eval_scene wants 256)
+        c.num_views = 8
         c.width, c.height = 640, 360
         c.sdf_max_cells = 2 ** 19
         c.label_spacing = LABEL_SPACING_MEDIUM
-        c.derived_view_stride = 8  # 8 frames a camera
+        c.derived_view_stride = 1
         c.workers = max(2, os.cpu_count() or 1)
     if suffix == "clean":
         c.depth_noise = False

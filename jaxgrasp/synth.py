@@ -46,6 +46,7 @@ from __future__ import annotations
 import argparse
 import concurrent.futures as futures
 import dataclasses
+import functools
 import json
 import multiprocessing
 import os
@@ -93,6 +94,16 @@ def _check_config(cfg) -> None:
     pool = min(len(objects.split_ids(s)) for s in SPLIT_OBJECTS.values())
     if not 1 <= lo <= hi <= 10 or hi > pool:
         raise ValueError(f"{where}: objects_per_scene must be (lo, hi) with 1 <= lo <= hi <= 10, got {(lo, hi)}")
+    t = cfg.get("min_object_thickness", 0.0)
+    if isinstance(t, bool) or not isinstance(t, (int, float)) or not 0 <= t < objects.MAX_EXTENT:
+        raise ValueError(f"{where}: min_object_thickness must be a number of metres in [0, {objects.MAX_EXTENT}), "
+                         f"got {t!r}")
+    if t > 0:
+        for split, objs in SPLIT_OBJECTS.items():
+            n = len(split_pool(objs, t, cfg.library_seed))
+            if cfg.scenes.get(split, 0) and n < hi:
+                raise ValueError(f"{where}: min_object_thickness {t} m leaves {n} {objs} objects for scenes.{split}, "
+                                 f"fewer than objects_per_scene's largest count {hi}")
     bad = [c for c in cfg.cameras if c not in layout.CAMERAS]
     if bad or not cfg.cameras:
         raise ValueError(f"{where}: cameras must be a non-empty subset of {layout.CAMERAS}, got {tuple(cfg.cameras)}")
@@ -121,18 +132,42 @@ def _check_config(cfg) -> None:
             raise ValueError(f"{where}: {name} must be a number of metres in (0, 1], got {v!r}")
 
 
+@functools.lru_cache(maxsize=None)
+def object_thickness(object_id: int, library_seed: int = 0) -> float:
+    """m: the smallest extent of library object ``object_id``'s bounding box (its
+    thickness lying on its largest face). With the protocol's gripper (finger
+    tips 0.01-0.04 m past the grasp point, 0.02 m high) an object lying on the
+    table thinner than ~2.5 cm has no grasp that clears the table."""
+    from jaxgrasp.data import scenes
+
+    return float(np.min(scenes.library_object(int(object_id), int(library_seed)).extents))
+
+
+def split_pool(objects_split: str, min_thickness: float = 0.0, library_seed: int = 0) -> list[int]:
+    """Catalogue ids of an object split (seen / similar / novel) at least
+    ``min_thickness`` m thick (``object_thickness``); 0 = all of them."""
+    from jaxgrasp.data import objects
+
+    ids = list(objects.split_ids(objects_split))
+    if min_thickness > 0:
+        ids = [i for i in ids if object_thickness(i, library_seed) >= min_thickness]
+    return ids
+
+
 def plan_scenes(cfg) -> list[ScenePlan]:
     """The scenes of a config, deterministic in ``cfg.seed``: ids from each
-    split's first id on, 1..10 distinct objects from the split's object pool."""
-    from jaxgrasp.data import layout, objects
+    split's first id on, 1..10 distinct objects from the split's object pool
+    (those at least ``cfg.min_object_thickness`` m thick, when it is > 0)."""
+    from jaxgrasp.data import layout
 
     plans = []
     lo, hi = tuple(cfg.objects_per_scene)
+    thick = float(cfg.get("min_object_thickness", 0.0))
     for split in layout.SPLIT_SCENES:
         for k in range(cfg.scenes.get(split, 0)):
             scene_id = layout.scene_id_for(split, k)
             rng = np.random.default_rng(_seed(cfg.seed, scene_id, 0))
-            pool = np.array(objects.split_ids(SPLIT_OBJECTS[split]))
+            pool = np.array(split_pool(SPLIT_OBJECTS[split], thick, cfg.library_seed))
             n = int(rng.integers(lo, hi + 1))
             ids = tuple(int(i) for i in np.sort(rng.choice(pool, size=n, replace=False)))
             plans.append(ScenePlan(scene_id, split, _seed(cfg.seed, scene_id, 1), ids))
@@ -484,7 +519,8 @@ def run(cfg, out: str | os.PathLike, *, overwrite: bool = False, quiet: bool = F
     t0 = time.perf_counter()
     # the manifest is what the data depends on: not the number of worker processes
     manifest = {"generator": "jaxgrasp.synth",
-                "config": {k: v for k, v in _cfg_dict(cfg).items() if k not in _NOT_IN_MANIFEST}}
+                "config": {k: v for k, v in _cfg_dict(cfg).items() if k not in _NOT_IN_MANIFEST
+                           and not (k == "min_object_thickness" and not v)}}  # 0: as roots made before the key
     root = layout.prepare_root(out, manifest, overwrite=overwrite)
     plans = plan_scenes(cfg)
     used = sorted({i for p in plans for i in p.object_ids})

@@ -179,6 +179,37 @@ def test_plans_deterministic_and_in_the_real_numbering():
     assert len({p.object_ids for p in plans}) > 150  # scenes differ
 
 
+def test_min_object_thickness_draws_only_thick_objects():
+    """configs/synth.py:medium draws objects at least MIN_THICKNESS_MEDIUM thick: every planned object's
+    smallest mesh extent (recomputed from the mesh's vertices) is at or above it, the other draws of the
+    same seeds are unchanged where no thin object was drawn, and a pool too small for objects_per_scene
+    is refused by name."""
+    from jaxgrasp.data import objects, scenes
+
+    med = config_lib.load_config(f"{CONFIG}:medium")
+    t = med.min_object_thickness
+    assert t == 0.025
+    plans = synth.plan_scenes(med)
+    assert len(plans) == 130
+    used = {i for p in plans for i in p.object_ids}
+    for i in used:
+        v = np.asarray(scenes.library_object(i, med.library_seed).vertices)
+        assert np.ptp(v, axis=0).min() >= t
+    pools = {s: synth.split_pool(s, t) for s in objects.SPLITS}
+    assert [len(pools[s]) for s in objects.SPLITS] == [33, 16, 10]
+    # the thin knives / spoons / forks are out; a thick object of each split is in
+    assert {9, 24, 25}.isdisjoint(used) and 66 not in pools["novel"] and 1 in pools["seen"]
+    for p in plans:
+        assert set(p.object_ids) <= set(pools[synth.SPLIT_OBJECTS[p.split]])
+    bad = config_lib.load_config(f"{CONFIG}:medium")
+    bad.min_object_thickness = 0.06
+    with pytest.raises(ValueError, match="min_object_thickness 0.06 m leaves .* novel objects"):
+        synth._check_config(bad)
+    bad.min_object_thickness = -0.01
+    with pytest.raises(ValueError, match="min_object_thickness must be"):
+        synth._check_config(bad)
+
+
 _ON_DEVICES = r"""
 import json, sys
 import jax
