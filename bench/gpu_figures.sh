@@ -41,6 +41,7 @@ for s in "${steps[@]}"; do
                 ${ECON_ARGS:-}
             cp "$W"/config.json "$W"/metrics.jsonl "$OUT"/ 2>/dev/null
             cp "$W"/eval.jsonl "$OUT"/ 2>/dev/null
+            [ -d "$W/eval" ] && tar czf "$OUT/econ_eval.tgz" -C "$W" eval  # ap.json files + the dumps
             tail -2 "$W"/metrics.jsonl ;;
         table3)  # issue 9: the four Table III rows on ${SET:-medium} (medium_clean: clean depth), same budget;
             # msgeo = stage 2 fine-tuned from the ms run (stage 1). EPOCHS overrides the rows' epochs
