@@ -164,10 +164,10 @@ def plan_scenes(cfg) -> list[ScenePlan]:
     lo, hi = tuple(cfg.objects_per_scene)
     thick = float(cfg.get("min_object_thickness", 0.0))
     for split in layout.SPLIT_SCENES:
+        pool = np.array(split_pool(SPLIT_OBJECTS[split], thick, cfg.library_seed))
         for k in range(cfg.scenes.get(split, 0)):
             scene_id = layout.scene_id_for(split, k)
             rng = np.random.default_rng(_seed(cfg.seed, scene_id, 0))
-            pool = np.array(split_pool(SPLIT_OBJECTS[split], thick, cfg.library_seed))
             n = int(rng.integers(lo, hi + 1))
             ids = tuple(int(i) for i in np.sort(rng.choice(pool, size=n, replace=False)))
             plans.append(ScenePlan(scene_id, split, _seed(cfg.seed, scene_id, 1), ids))

@@ -125,30 +125,38 @@ def _unit_normals(triangles: jax.Array, face: jax.Array) -> jax.Array:
     return jnp.where((face >= 0)[:, None] & (ln > 0), n / jnp.where(ln > 0, ln, 1), 0)
 
 
-@functools.partial(jax.jit, static_argnames=("max_width", "face_chunk", "ray_chunk"))
-def _contacts_impl(triangles, centers, rotations, depths, widths, face_mask, *, max_width, face_chunk, ray_chunk):
-    dt = jnp.result_type(triangles.dtype, centers.dtype, rotations.dtype, depths.dtype)
-    triangles, centers, rotations, depths = (a.astype(dt) for a in (triangles, centers, rotations, depths))
+def _jaw_rays(centers: jax.Array, rotations: jax.Array, depths: jax.Array,
+              half: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """The two jaws' rays of G grasps: centers (G, 3), rotations (G, 3, 3), depths (G,),
+    half (G, 1) each jaw's travel (m; 0 = a zero direction, no hit). Returns origins
+    (2G, 3) and directions (2G, 3) (rows: jaw 1 then jaw 2 of the same grasp side by
+    side, coherent ray blocks; directions scaled to the travel, so t in (0, 1] is the
+    whole travel) and the jaw-line centres c (G, 3). Same frame as the inputs."""
     g = centers.shape[0]
-    if widths is None:
-        half = jnp.full((g, 1), 0.5 * max_width, dt)
-    else:
-        w = widths.astype(dt)
-        half = jnp.where(jnp.isfinite(w) & (w > 0), 0.5 * w, 0)[:, None]  # 0: zero direction, no hit
     c = centers + depths[:, None] * rotations[:, :, 0]
     y = rotations[:, :, 1]
-    y = y / jnp.maximum(jnp.linalg.norm(y, axis=-1, keepdims=True), jnp.finfo(dt).tiny)
-    # rows (G, 2): jaw 1 then jaw 2 of the same grasp side by side (coherent ray blocks).
-    # Directions are scaled to the travel (w / 2), so t in (0, 1] is the whole travel.
+    y = y / jnp.maximum(jnp.linalg.norm(y, axis=-1, keepdims=True), jnp.finfo(y.dtype).tiny)
     origins = jnp.stack([c - half * y, c + half * y], axis=1).reshape(2 * g, 3)
     dirs = jnp.stack([half * y, -half * y], axis=1).reshape(2 * g, 3)
-    ray = ray_mesh_intersect(origins, dirs, triangles, face_mask, t_min=0.0, t_max=1.0,
-                             face_chunk=face_chunk, ray_chunk=ray_chunk)
-    n = _unit_normals(triangles, ray.face)
+    return origins, dirs, c
+
+
+def _width_travel(widths: jax.Array) -> jax.Array:
+    """(G,) per-grasp open widths -> (G, 1) jaw travel w / 2 (0 where non-positive or non-finite)."""
+    return jnp.where(jnp.isfinite(widths) & (widths > 0), 0.5 * widths, 0)[:, None]
+
+
+def _contacts_from_hits(triangles: jax.Array, origins: jax.Array, dirs: jax.Array, c: jax.Array, half: jax.Array,
+                        hit: jax.Array, t: jax.Array, face: jax.Array) -> JawContacts:
+    """``JawContacts`` of G grasps from their jaw rays (``_jaw_rays``: origins / dirs
+    (2G, 3), c (G, 3), half (G, 1)) and the first hits of those rays on ``triangles``
+    (F, 3, 3): hit (2G,) bool, t (2G,) ray parameter, face (2G,) int (-1 = none), as
+    ``kernels.mesh.ray_mesh_intersect`` returns them."""
+    g = c.shape[0]
+    n = _unit_normals(triangles, face)
     entering = jnp.sum(n * dirs, axis=-1) < 0
-    hit = ray.hit
     inside = hit & ~entering
-    tt = jnp.where(hit, ray.t, 0)
+    tt = jnp.where(hit, t, 0)
     pts = jnp.where(hit[:, None], origins + tt[:, None] * dirs, jnp.repeat(c, 2, axis=0))
     s = jnp.where(hit, tt * jnp.repeat(half[:, 0], 2), jnp.inf)
     pts, s, n, hit, inside = (a.reshape(g, 2, *a.shape[1:]) for a in (pts, s, n, hit, inside))
@@ -157,7 +165,19 @@ def _contacts_impl(triangles, centers, rotations, depths, widths, face_mask, *, 
     good = hit & ~inside
     valid = good[:, 0] & good[:, 1] & (dist > 0)
     return JawContacts(p1, p2, s[:, 0], s[:, 1], n[:, 0], n[:, 1], hit[:, 0], hit[:, 1], inside[:, 0],
-                       inside[:, 1], valid, jnp.where(valid, dist, 0).astype(dt))
+                       inside[:, 1], valid, jnp.where(valid, dist, 0).astype(p1.dtype))
+
+
+@functools.partial(jax.jit, static_argnames=("max_width", "face_chunk", "ray_chunk"))
+def _contacts_impl(triangles, centers, rotations, depths, widths, face_mask, *, max_width, face_chunk, ray_chunk):
+    dt = jnp.result_type(triangles.dtype, centers.dtype, rotations.dtype, depths.dtype)
+    triangles, centers, rotations, depths = (a.astype(dt) for a in (triangles, centers, rotations, depths))
+    g = centers.shape[0]
+    half = jnp.full((g, 1), 0.5 * max_width, dt) if widths is None else _width_travel(widths.astype(dt))
+    origins, dirs, c = _jaw_rays(centers, rotations, depths, half)
+    ray = ray_mesh_intersect(origins, dirs, triangles, face_mask, t_min=0.0, t_max=1.0,
+                             face_chunk=face_chunk, ray_chunk=ray_chunk)
+    return _contacts_from_hits(triangles, origins, dirs, c, half, ray.hit, ray.t, ray.face)
 
 
 def jaw_contacts(

@@ -438,38 +438,16 @@ def mesh_score_fn(triangles: Sequence[Any] | Any, face_mask: Any | None = None,
 def _mesh_mu_batched(meshes, tris, grasps, active, *, mu_bins, method):
     """(K, R) smallest holding mu bin or -1 for object-frame grasps (K, R, 17), row k on
     prepared mesh k (``tris`` (K, F, 3, 3) its padded triangles): ``_mesh_mu`` (the jaw
-    contacts of ``kernels.contacts.jaw_contacts``) for all objects in one call."""
+    contacts of ``kernels.contacts.jaw_contacts``, by its own ray and contact helpers) for all
+    objects in one call."""
     kk, r = grasps.shape[:2]
-    dt = jnp.float32
     rot = grasps[..., 4:13].reshape(kk, r, 3, 3)
-    centers, depths, w = grasps[..., 13:16], grasps[..., 3], grasps[..., 1]
-    half = jnp.where(jnp.isfinite(w) & (w > 0), 0.5 * w, 0)[..., None]  # 0: zero direction, no hit
-    c = centers + depths[..., None] * rot[..., :, 0]
-    y = rot[..., :, 1]
-    y = y / jnp.maximum(jnp.linalg.norm(y, axis=-1, keepdims=True), jnp.finfo(dt).tiny)
-    # per object (R, 2): jaw 1 then jaw 2 of the same grasp side by side, directions scaled to w / 2
-    origins = jnp.stack([c - half * y, c + half * y], axis=2).reshape(kk, 2 * r, 3)
-    dirs = jnp.stack([half * y, -half * y], axis=2).reshape(kk, 2 * r, 3)
+    half = jax.vmap(contacts._width_travel)(grasps[..., 1])  # (K, R, 1)
+    origins, dirs, c = jax.vmap(contacts._jaw_rays)(grasps[..., 13:16], rot, grasps[..., 3], half)  # (K, 2R, 3)
     ray = mesh_kernels.ray_mesh_intersect_batched(origins, dirs, meshes, active, t_min=0.0, t_max=1.0, method=method)
-
-    def unit_normals(tri, face):
-        t = tri[jnp.maximum(face, 0)]  # (R, 3, 3)
-        n = jnp.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
-        ln = jnp.linalg.norm(n, axis=-1, keepdims=True)
-        return jnp.where((face >= 0)[:, None] & (ln > 0), n / jnp.where(ln > 0, ln, 1), 0)
-
-    n = jax.vmap(unit_normals)(tris, ray.face)
-    entering = jnp.sum(n * dirs, axis=-1) < 0
-    hit = ray.hit
-    inside = hit & ~entering
-    tt = jnp.where(hit, ray.t, 0)
-    pts = jnp.where(hit[..., None], origins + tt[..., None] * dirs, jnp.repeat(c, 2, axis=1))
-    pts, n, hit, inside = (a.reshape(kk * r, 2, *a.shape[2:]) for a in (pts, n, hit, inside))
-    p1, p2 = pts[:, 0], pts[:, 1]
-    dist = jnp.linalg.norm(p2 - p1, axis=-1)
-    good = hit & ~inside
-    valid = good[:, 0] & good[:, 1] & (dist > 0)
-    mu = contacts.force_closure_mu(p1, p2, n[:, 0], n[:, 1], valid, mu_bins=mu_bins).mu
+    jc = jax.vmap(contacts._contacts_from_hits)(tris, origins, dirs, c, half, ray.hit, ray.t, ray.face)
+    flat = [x.reshape(kk * r, *x.shape[2:]) for x in (jc.p1, jc.p2, jc.n1, jc.n2, jc.valid)]
+    mu = contacts.force_closure_mu(*flat, mu_bins=mu_bins).mu
     return mu.reshape(kk, r)
 
 
