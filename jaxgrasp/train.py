@@ -887,13 +887,16 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     from tqdm.auto import tqdm
 
     bar = tqdm(total=num_steps, initial=start, desc="train", disable=not progress, dynamic_ncols=True)
+    # The writer first: torch.utils.tensorboard imports torch, and a module imported in this thread while the
+    # loader threads run is seen by them half-initialised (scipy's array-API checks look torch up in
+    # sys.modules: "partially initialized module 'torch'", a GPU run lost to it).
+    tb = tensorboard_writer(workdir / TENSORBOARD_DIR) if tc.get("tensorboard", True) else None
     it = data.batches(start) if start < num_steps else None
     pending: tuple[int, Any] | None = None  # (step done, device metrics) checked one step behind
     ref: list = []  # [time, step] of the last rate reference (set once the first step has run)
     first_step_s = None
     first_logged: list = []
     mf = open(metrics_path, "a")
-    tb = tensorboard_writer(workdir / TENSORBOARD_DIR) if tc.get("tensorboard", True) else None
 
     def log_eval(res):
         if tb is not None and res is not None:

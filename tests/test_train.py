@@ -539,11 +539,17 @@ def test_tensorboard_scalars_when_a_writer_is_installed(root, tmp_path, monkeypa
     import sys
     import types
 
+    import threading
+
     calls, events = [], []
+    base_threads = {t.ident for t in threading.enumerate()}
 
     class Writer:
         def __init__(self, logdir):
+            # opened before the loader starts: importing torch's writer while loader threads run broke a GPU
+            # run (they saw a half-imported torch through scipy)
             calls.append(logdir)
+            calls.append(sorted(t.name for t in threading.enumerate() if t.ident not in base_threads))
 
         def add_scalar(self, tag, value, step):
             events.append((tag, float(value), int(step)))
@@ -558,7 +564,7 @@ def test_tensorboard_scalars_when_a_writer_is_installed(root, tmp_path, monkeypa
     cfg = _cfg(root, num_steps=4, checkpoint_every=4)
     cfg.eval.enabled, cfg.eval.anns = True, (0,)
     res = T.train_and_evaluate(cfg, tmp_path)
-    assert calls == [str(tmp_path / T.TENSORBOARD_DIR), "closed"]
+    assert calls == [str(tmp_path / T.TENSORBOARD_DIR), [], "closed"]
     lines = _losses(tmp_path)
     for s, ln in lines.items():
         for k, v in ln.items():
