@@ -2,8 +2,8 @@
 # The GPU figures still to be recorded in bench/RESULTS.md (issues 5, 6, 8, 9), one command each,
 # in the order of their cost. Run on the GPU machine from the repo root; each step has its own time
 # limit so a slow one cannot take the others' time. Output: bench/gpu_figures_<date>/<step>.txt.
-#   bash bench/gpu_figures.sh [step ...]     # steps: fps eval train msgeo agreement (default), medium econ table3
-# (medium / econ: the issue 8 training run; table3: issue 9's ablation; several calls of at most $LIMIT s each;
+#   bash bench/gpu_figures.sh [step ...]     # steps: fps eval train msgeo agreement (default), medium econ refs table3
+# (medium / econ / refs: the issue 8 training run and its baseline / oracle; table3: issue 9's ablation; several calls of at most $LIMIT s each;
 #  each resumes)
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -43,6 +43,15 @@ for s in "${steps[@]}"; do
             cp "$W"/eval.jsonl "$OUT"/ 2>/dev/null
             [ -d "$W/eval" ] && tar czf "$OUT/econ_eval.tgz" -C "$W" eval  # ap.json files + the dumps
             tail -2 "$W"/metrics.jsonl ;;
+        refs)  # issue 8: the analytic baseline and the label oracle on medium's test frames (realsense), once
+            # (the econ run scores them only after its own evaluation, which a time limit may cut off)
+            for m in antipodal oracle; do
+                D="$JAXGRASP_CACHE/refs/$m"
+                timeout "${LIMIT:-300}" python -m jaxgrasp.baseline --root "$JAXGRASP_CACHE/medium" --dump "$D" \
+                    --method "$m" --split all --camera realsense --quiet \
+                && python -m jaxgrasp.evaluate --root "$JAXGRASP_CACHE/medium" --dump "$D" --split all \
+                    --camera realsense --out "$OUT/ref_$m.json"
+            done ;;
         table3)  # issue 9: the four Table III rows on ${SET:-medium} (medium_clean: clean depth), same budget;
             # msgeo = stage 2 fine-tuned from the ms run (stage 1). EPOCHS overrides the rows' epochs
             # (a smaller equal budget). Resumes; a finished row (DONE) is skipped. Rerun until all are DONE.
