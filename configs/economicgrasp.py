@@ -73,6 +73,11 @@ def get_config(variant: str = "") -> ml_collections.ConfigDict:
     c.model.dropout = 0.05
     c.model.group_width = 256  # the grouped-feature encoder's width (mlp1 / local attention / mlp2)
     c.model.match_radius = 0.005  # m: a seed is supervised when its nearest label point is closer (EconomicGrasp)
+    # the training-time grouping rotation: "label" = the reference's (the label's own frame; inference groups
+    # in the template, so the head must learn to be equivariant to the frame's in-plane turn, which a
+    # demo-sized run had not: 25.5 deg median error); "template" = inference's, with the label angles
+    # re-expressed in it (at the demo sizes, 128 seeds, its angle loss stayed at chance for 580 steps)
+    c.model.grouping_frame = "label"
 
     c.train = ml_collections.ConfigDict()
     c.train.batch_size = 4

@@ -138,7 +138,8 @@ class EconomicGrasp(nnx.Module):
     Args:
       cfg: the ``model`` config (backbone; voxel_size, init_dim, planes, capacity
         (0 = the number of points) for minkunet; the ``pointnet2`` section for
-        pointnet2; feature_dim, num_seeds, num_views, graspness_threshold, dropout, group_width, match_radius).
+        pointnet2; feature_dim, num_seeds, num_views, graspness_threshold, dropout, group_width, match_radius,
+        grouping_frame).
       rngs: nnx.Rngs with ``params`` and ``dropout`` streams.
     """
 
@@ -159,7 +160,8 @@ class EconomicGrasp(nnx.Module):
         else:
             raise ValueError(f"model.backbone: expected 'minkunet' or 'pointnet2', got {kind!r}")
         heads = heads or EconomicHeads
-        optional = {k: conv(cfg[k]) for k, conv in (("group_width", int), ("match_radius", float)) if k in cfg}
+        optional = {k: conv(cfg[k]) for k, conv in (("group_width", int), ("match_radius", float),
+                                                      ("grouping_frame", str)) if k in cfg}
         self.heads = heads(int(cfg.feature_dim), num_seeds=int(cfg.num_seeds), num_views=int(cfg.num_views),
                            graspness_threshold=float(cfg.graspness_threshold), dropout=float(cfg.dropout),
                            rngs=rngs, **optional)  # absent (older run folders): the heads' defaults

@@ -187,6 +187,96 @@ def test_assign_targets_matches_numpy():
     assert a["valid"].any() and not a["valid"].all()
 
 
+def _np_template_class(label_rot, tmpl_rot, k, a=12):
+    """numpy reference: the template-frame class whose rotation is nearest the label grasp's (brute force over
+    the A classes and the jaw's pi symmetry, by the angle between the closing axes)."""
+    th = k * np.pi / a
+    y_g = np.cos(th) * label_rot[:, 1] + np.sin(th) * label_rot[:, 2]
+    best, err = -1, np.inf
+    for c in range(a):
+        y_c = np.cos(c * np.pi / a) * tmpl_rot[:, 1] + np.sin(c * np.pi / a) * tmpl_rot[:, 2]
+        e = np.degrees(np.arccos(min(1.0, abs(float(y_c @ y_g)) / np.linalg.norm(y_g))))
+        if e < err - 1e-9:
+            best, err = c, e
+    return best, err
+
+
+def test_template_angle_class_matches_numpy():
+    """Label grasps re-expressed in the template frame: a label frame that is the template turned in plane by
+    phi (or that, mirrored, or with its approach tilted up to 3 deg, as the view re-indexing leaves it) gives
+    the class of the nearest template-frame grasp, off by at most 7.5 deg (+ the tilt)."""
+    rng = np.random.default_rng(11)
+    tmpl = E.template_rotations(_V)
+    n = 400
+    v, k = rng.integers(0, _V, n), rng.integers(0, 12, n)
+    phi = rng.uniform(-np.pi, np.pi, n)
+    lab = np.stack([tmpl[v[i]] @ _np_rot(np.array([1.0, 0, 0]), phi[i]) for i in range(n)])
+    tilt = rng.normal(size=(n, 3)) * np.radians(3.0) / np.sqrt(3)
+    for i in range(n):  # small rotation about a random axis (Rodrigues), then every 4th mirrored (z flipped)
+        w = tilt[i]; t = np.linalg.norm(w); kx = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]]) / t
+        lab[i] = (np.eye(3) + np.sin(t) * kx + (1 - np.cos(t)) * kx @ kx) @ lab[i]
+        if i % 4 == 0:
+            lab[i] = lab[i] @ np.diag([1.0, 1.0, -1.0])
+    got = np.asarray(E.template_angle_class(jnp.asarray(lab, jnp.float32), jnp.asarray(tmpl[v]), jnp.asarray(k)))
+    assert got.dtype == np.int32 and got.min() >= 0 and got.max() < 12
+    errs = []
+    for i in range(n):
+        ref, err = _np_template_class(lab[i], tmpl[v[i]], k[i])
+        errs.append(err)
+        if err < 7.0:  # away from a tie between two classes
+            assert got[i] == ref, (i, got[i], ref, err)
+    assert max(errs) <= 7.5 + 3.5
+    # an exact in-plane turn by a multiple of the class step shifts the class by as many
+    lab0 = np.stack([tmpl[v[i]] @ _np_rot(np.array([1.0, 0, 0]), 3 * np.pi / 12) for i in range(n)])
+    got0 = np.asarray(E.template_angle_class(jnp.asarray(lab0, jnp.float32), jnp.asarray(tmpl[v]), jnp.asarray(k)))
+    np.testing.assert_array_equal(got0, (k + 3) % 12)
+
+
+def test_assign_targets_template_frame():
+    """frame="template": the grouping rotation is the template of the seed's view, the angle targets are the
+    label angles re-expressed in it, everything else is as in the label frame; a bad frame name raises."""
+    rng = np.random.default_rng(4)
+    b, m, l = 2, 24, 40
+    t = _tiny_targets(rng, b, l)
+    seeds = t["label_points"][:, rng.integers(0, 20, m)] + rng.normal(0, 0.004, (b, m, 3)).astype(np.float32)
+    smask = np.ones((b, m), bool)
+    smask[0, -3:] = False
+    vi = rng.integers(0, _V, (b, m)).astype(np.int32)
+    args = (jnp.asarray(seeds), jnp.asarray(smask), jnp.asarray(vi), {k: jnp.asarray(v) for k, v in t.items()})
+    a_l = {k: np.asarray(v) for k, v in E.assign_targets(*args).items()}
+    a_t = {k: np.asarray(v) for k, v in E.assign_targets(*args, frame="template").items()}
+    tmpl = E.template_rotations(_V)
+    np.testing.assert_allclose(a_t["rotation"], tmpl[vi], atol=1e-6)
+    for key in ("valid", "view_valid", "point_valid", "has_label", "depth", "score", "width", "nearest"):
+        np.testing.assert_array_equal(a_t[key], a_l[key])
+    vv = a_l["view_valid"]
+    assert vv.any() and not vv.all()
+    np.testing.assert_array_equal(a_t["angle"][~vv], 12)
+    for i, j in zip(*np.nonzero(vv)):
+        ref, err = _np_template_class(a_l["rotation"][i, j], tmpl[vi[i, j]], int(a_l["angle"][i, j]))
+        if err < 7.0:
+            assert a_t["angle"][i, j] == ref
+    # the heads: grouped in the template of each seed's view in training too
+    n, c = 64, 16
+    f = jnp.asarray(rng.normal(size=(b, n, c)).astype(np.float32))
+    p = t["label_points"][:, rng.integers(0, l, n)] + rng.normal(0, 0.004, (b, n, 3)).astype(np.float32)
+    for frame in ("label", "template"):
+        heads = E.EconomicHeads(c, num_seeds=16, grouping_frame=frame, rngs=nnx.Rngs(0))
+        heads.eval()
+        out = heads(f, jnp.asarray(p), targets=args[3])
+        r, vi2 = np.asarray(out["rotation"]), np.asarray(out["view_index"])
+        sup = np.asarray(out["assigned"]["has_label"])
+        assert sup.any()
+        if frame == "template":
+            np.testing.assert_allclose(r, tmpl[vi2], atol=1e-6)
+        else:
+            assert not np.allclose(r[sup], tmpl[vi2][sup], atol=1e-3)
+    with pytest.raises(ValueError, match="frame must be one of"):
+        E.assign_targets(*args, frame="camera")
+    with pytest.raises(ValueError, match="grouping_frame must be one of"):
+        E.EconomicHeads(16, num_seeds=8, grouping_frame="object", rngs=nnx.Rngs(0))
+
+
 def test_heads_match_radius_sets_which_seeds_are_supervised():
     """``EconomicHeads(match_radius=r)``: a seed is point-matched when its nearest label point is
     closer than r (the reference's 5 mm by default; larger for a coarse label grid)."""

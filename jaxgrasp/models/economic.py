@@ -34,7 +34,10 @@ What the reference does (iSEE-Laboratory/EconomicGrasp), and where jaxgrasp diff
   inference the template ``rot(-v_j, 0)``. Here ``assign_targets`` (pure,
   jittable; ``kernels.grouping.knn`` k = 1) with the host-side arrays of
   ``jaxgrasp.data.econ_targets.frame_targets``; seeds without any label point
-  keep the template rotation. Note: since only matched views are supervised,
+  keep the template rotation. ``frame="template"`` (``model.grouping_frame``;
+  the configs keep the reference's "label") groups in the template in training too, with the
+  label angles re-expressed in it (``template_angle_class``), so training and
+  inference see the same frame. Note: since only matched views are supervised,
   the extra "no grasp" classes (angle 12, depth 4) are never a training target
   in the reference, and here neither.
 * ``Cylinder_Grouping_Global_Interaction``: cylinder query r = 0.05,
@@ -91,8 +94,8 @@ from jaxgrasp.kernels.sampling import farthest_point_sample
 
 __all__ = [
     "LOSS_WEIGHTS", "SCORE_BINS", "EconomicHeads", "graspable_mask", "sample_seeds", "select_views",
-    "template_rotations", "group_in_cylinders", "assign_targets", "economic_loss", "decode", "postprocess",
-    "smooth_l1", "cross_entropy",
+    "template_rotations", "template_angle_class", "GROUPING_FRAMES", "group_in_cylinders", "assign_targets",
+    "economic_loss", "decode", "postprocess", "smooth_l1", "cross_entropy",
 ]
 
 LOSS_WEIGHTS = {"objectness": 1.0, "graspness": 10.0, "view": 100.0, "angle": 1.0, "depth": 1.0,
@@ -180,9 +183,44 @@ def group_in_cylinders(seed_xyz: jax.Array, seed_mask: jax.Array, rotations: jax
     return idx, local
 
 
+GROUPING_FRAMES = ("label", "template")
+"""``assign_targets`` / ``EconomicHeads`` ``grouping_frame``: the training-time grouping rotation."""
+
+
+def template_angle_class(label_rotation: jax.Array, template_rotation: jax.Array, angle_class: jax.Array,
+                         num_angles: int = 12) -> jax.Array:
+    """The in-plane angle class, relative to the template view frame, of a label grasp.
+
+    The label grasp is ``label_rotation @ Rx(k pi / A)``. Its closing axis is
+    ``y_g = cos(k pi / A) y_l + sin(k pi / A) z_l`` (the columns of
+    ``label_rotation``). The class returned is ``round(psi / (pi / A)) mod A``,
+    with ``psi = atan2(z_t . y_g, y_t . y_g)`` measured in the template
+    rotation's y-z plane. A parallel jaw is the same grasp at psi + pi, and
+    that is A classes later: the same class mod A. The two approach axes
+    differ only by the view lattice's re-indexing. The rounding error is at
+    most pi / 2A (7.5 deg at A = 12). A mirrored (improper) label rotation is
+    fine: only the approach and closing axes define the grasp.
+
+    Args:
+      label_rotation, template_rotation: (..., 3, 3), columns = gripper axes, camera frame.
+      angle_class: (...) int, the label's class k in [0, A).
+      num_angles: A.
+
+    Returns:
+      (...) int32 classes in [0, A).
+    """
+    step = jnp.pi / num_angles
+    th = angle_class.astype(jnp.float32) * step
+    y_g = jnp.cos(th)[..., None] * label_rotation[..., :, 1] + jnp.sin(th)[..., None] * label_rotation[..., :, 2]
+    c = jnp.sum(template_rotation[..., :, 1] * y_g, axis=-1)
+    s = jnp.sum(template_rotation[..., :, 2] * y_g, axis=-1)
+    k = jnp.round(jnp.arctan2(s, c) / step).astype(jnp.int32)
+    return jnp.mod(k, num_angles)
+
+
 def assign_targets(seed_xyz: jax.Array, seed_mask: jax.Array, view_index: jax.Array,
                    targets: Mapping[str, jax.Array], *, template: jax.Array | None = None,
-                   radius: float = POINT_MATCH_RADIUS) -> dict[str, jax.Array]:
+                   radius: float = POINT_MATCH_RADIUS, frame: str = "label") -> dict[str, jax.Array]:
     """Match seeds to economic labels (``process_grasp_labels``; module docstring).
 
     Args:
@@ -193,13 +231,25 @@ def assign_targets(seed_xyz: jax.Array, seed_mask: jax.Array, view_index: jax.Ar
         object_view_rot (B, K, V, 3, 3).
       template: (V, 3, 3) fallback rotations (default ``template_rotations(V)``).
       radius: point-match radius (m, strict).
+      frame: the grouping rotation. "label" (the reference): the matched label's
+        ``R_pose @ rot(-v_obj, 0)``; the label angles are relative to it.
+        "template": ``template[view_index]``, the frame inference groups in;
+        the angle targets are re-expressed in it (``template_angle_class``).
+        Measured on a trained demo model: grouped in the label frame in
+        training and in the template frame at inference, its predicted
+        rotations were a median 25.5 deg off the labels. That is the same
+        error as the label angle applied unchanged to the template frame: the
+        head had not learned to be equivariant to the frame's in-plane turn.
 
     Returns dict (all (B, M) unless noted): vgraspness (B, M, V), angle int32 (12 where
       unmatched), depth int32 (4), score float32 (0), width float32 (0.1 m), has_label
       (seed real and some label point), point_valid, view_valid, valid (supervised seeds),
-      rotation (B, M, 3, 3) grouping rotation (label frame, template without label),
+      rotation (B, M, 3, 3) grouping rotation (frame "label": the label's, the template without
+      a label; "template": the template),
       nearest (B, M) int32 label row.
     """
+    if frame not in GROUPING_FRAMES:
+        raise ValueError(f"assign_targets: frame must be one of {GROUPING_FRAMES}, got {frame!r}")
     lp, lm = targets["label_points"], targets["label_mask"]
     nv = targets["label_vgraspness"].shape[-1]
     num_angles = 12
@@ -222,7 +272,12 @@ def assign_targets(seed_xyz: jax.Array, seed_mask: jax.Array, view_index: jax.Ar
     vg = jax.vmap(lambda t, i: t[i])(targets["label_vgraspness"], nn)
     obj = jax.vmap(lambda t, i: t[i])(targets["label_object"], nn)
     rot_lab = jax.vmap(lambda r, o, v: r[o, v])(targets["object_view_rot"], obj, view_index)
-    rot = jnp.where(has[..., None, None], rot_lab, template[view_index])
+    tmpl = template[view_index]
+    if frame == "template":
+        ang = jnp.where(view_valid, template_angle_class(rot_lab, tmpl, jnp.maximum(ang, 0), num_angles), ang)
+        rot = tmpl
+    else:
+        rot = jnp.where(has[..., None, None], rot_lab, tmpl)
     return {
         "vgraspness": vg,
         "angle": jnp.where(view_valid, ang, num_angles),
@@ -370,13 +425,18 @@ class EconomicHeads(nnx.Module):
     ``group_width`` W is the grouped-feature encoder's width (mlp1 / attention / mlp2; EconomicGrasp's
     256, smaller for the CPU demo sizes). ``match_radius``: a seed is supervised when its nearest label
     point is closer than this (m; EconomicGrasp's 5 mm, for labels as dense as GraspNet's; a coarser
-    label grid needs a larger one or few seeds are supervised).
+    label grid needs a larger one or few seeds are supervised). ``grouping_frame``: the training-time
+    grouping rotation, "label" (the reference) or "template" (inference's; ``assign_targets``).
     """
 
     def __init__(self, in_channels: int = 512, *, num_seeds: int = 1024, num_views: int = 300,
                  num_angles: int = 12, num_depths: int = 4, cylinder_radius: float = 0.05, hmin: float = -0.02,
                  hmax: float = 0.04, nsample: int = 16, graspness_threshold: float = 0.1, dropout: float = 0.05,
-                 group_width: int = 256, match_radius: float = POINT_MATCH_RADIUS, rngs: nnx.Rngs):
+                 group_width: int = 256, match_radius: float = POINT_MATCH_RADIUS, grouping_frame: str = "label",
+                 rngs: nnx.Rngs):
+        if grouping_frame not in GROUPING_FRAMES:
+            raise ValueError(f"EconomicHeads: grouping_frame must be one of {GROUPING_FRAMES}, got {grouping_frame!r}")
+        self.grouping_frame = grouping_frame
         self.in_channels, self.num_seeds, self.num_views = in_channels, num_seeds, num_views
         self.group_width = w = int(group_width)
         self.match_radius = float(match_radius)
@@ -474,7 +534,7 @@ class EconomicHeads(nnx.Module):
         template = self.template[...]
         if targets is not None:
             assigned = assign_targets(seed_xyz, seed_mask, view_index, targets, template=template,
-                                      radius=self.match_radius)
+                                      radius=self.match_radius, frame=self.grouping_frame)
             out["assigned"] = assigned
             rot = lax.stop_gradient(assigned["rotation"])
         else:
