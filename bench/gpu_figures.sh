@@ -36,7 +36,7 @@ for s in "${steps[@]}"; do
             timeout "${LIMIT:-560}" python -m jaxgrasp.synth --config configs/synth.py:medium \
                 --out "$JAXGRASP_CACHE/medium" --quiet ;;
         econ)  # issue 8: EconomicGrasp on medium (resumes from its workdir; rerun until the AP table comes)
-            W="$JAXGRASP_CACHE/runs/econ-gpu"
+            W="$JAXGRASP_CACHE/runs/${ECON_RUN:-econ-gpu}"  # ECON_RUN: another run folder (an A/B beside it)
             timeout "${LIMIT:-560}" python -m jaxgrasp.train --config configs/economicgrasp.py:gpu --workdir "$W" \
                 ${ECON_ARGS:-}
             cp "$W"/config.json "$W"/metrics.jsonl "$OUT"/ 2>/dev/null
