@@ -481,18 +481,3 @@ def test_scene_ids_by_split(tmp_path):
     assert gr.scene_ids("test_similar") == [135]
     assert gr.scene_ids("test_novel") == [170, 189]
     assert gr.cameras(0) == () and gr.ann_ids(0, "kinect") == []
-
-
-def test_quaternion_matrices_equal_scipys():
-    """read_annotations' numpy quaternion -> matrix (used by the loader threads instead of scipy) against
-    scipy's Rotation, on random and unnormalised quaternions, the identity and w < 0."""
-    rng = np.random.default_rng(7)
-    q = rng.normal(size=(200, 4)) * rng.uniform(0.1, 10.0, (200, 1))
-    q = np.concatenate([q, [[1, 0, 0, 0], [-1, 0, 0, 0], [0, 0, 0, 1e-3]]])
-    r = G.quat_wxyz_to_matrix(q)
-    np.testing.assert_allclose(r, Rotation.from_quat(q, scalar_first=True).as_matrix(), atol=1e-12)
-    np.testing.assert_allclose(r @ np.swapaxes(r, -1, -2), np.broadcast_to(np.eye(3), r.shape), atol=1e-12)
-    np.testing.assert_allclose(np.linalg.det(r), 1.0, atol=1e-12)
-    assert G.quat_wxyz_to_matrix(q.reshape(-1, 1, 4)).shape == (len(q), 1, 3, 3)
-    with pytest.raises(ValueError, match=r"\(\.\.\., 4\)"):
-        G.quat_wxyz_to_matrix(np.zeros((3, 3)))

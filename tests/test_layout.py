@@ -511,3 +511,21 @@ def test_write_model_resume_and_sdf(tmp_path):
         L.write_model(tmp_path, 1000, obj, **kw)
     with pytest.raises(TypeError, match="ObjectMesh"):
         L.write_model(tmp_path, 4, "box", **kw)
+
+
+def test_quaternion_to_rotation_equals_scipys_and_inverts_rotation_to_quaternion():
+    """read_annotations' quaternion -> matrix (plain numpy, used by the loader threads instead of scipy) against
+    scipy's Rotation on random and unnormalised quaternions, the identity and w < 0; and the round trip with
+    rotation_to_quaternion."""
+    rng = np.random.default_rng(7)
+    q = rng.normal(size=(200, 4)) * rng.uniform(0.1, 10.0, (200, 1))
+    q = np.concatenate([q, [[1, 0, 0, 0], [-1, 0, 0, 0], [0, 0, 0, 1e-3]]])
+    r = L.quaternion_to_rotation(q)
+    np.testing.assert_allclose(r, Rotation.from_quat(q, scalar_first=True).as_matrix(), atol=1e-12)
+    np.testing.assert_allclose(r @ np.swapaxes(r, -1, -2), np.broadcast_to(np.eye(3), r.shape), atol=1e-12)
+    np.testing.assert_allclose(np.linalg.det(r), 1.0, atol=1e-12)
+    np.testing.assert_allclose(L.quaternion_to_rotation(L.rotation_to_quaternion(r)), r, atol=1e-12)
+    assert L.quaternion_to_rotation(q.reshape(-1, 1, 4)).shape == (len(q), 1, 3, 3)
+    with pytest.raises(ValueError, match=r"\(\.\.\., 4\)"):
+        L.quaternion_to_rotation(np.zeros((3, 3)))
+

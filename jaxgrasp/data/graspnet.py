@@ -46,7 +46,7 @@ __all__ = [
     "Frame", "FramePoints", "GraspLabels", "GraspNetRoot", "META_POSE_RIGID_TOLERANCE",
     "XML_META_ROTATION_TOLERANCE", "XML_META_TRANSLATION_TOLERANCE", "frame_points", "load_collision_labels",
     "load_frame", "load_grasp_labels", "load_model_mesh", "load_model_points", "read_annotations", "read_meta",
-    "quat_wxyz_to_matrix", "read_object_id_list", "T_table_from_cam", "voxel_downsample",
+    "read_object_id_list", "T_table_from_cam", "voxel_downsample",
 ]
 
 XML_META_TRANSLATION_TOLERANCE = 1e-3  # m
@@ -273,27 +273,9 @@ def read_annotations(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, l
     n = len(ids)
     poses = np.tile(np.eye(4), (n, 1, 1))
     if n:
-        poses[:, :3, :3] = quat_wxyz_to_matrix(np.asarray(quat))
+        poses[:, :3, :3] = L.quaternion_to_rotation(np.asarray(quat))
         poses[:, :3, 3] = pos
     return np.asarray(ids, np.int64), poses, names
-
-
-def quat_wxyz_to_matrix(quat: np.ndarray) -> np.ndarray:
-    """(..., 4) quaternions "w x y z" (any non-zero norm: normalised here) -> (..., 3, 3) float64
-    rotation matrices, ``R @ v`` rotating a vector. Plain numpy, the same matrices as scipy's
-    ``Rotation.from_quat(q, scalar_first=True).as_matrix()``; safe to call from loader threads (scipy's
-    array-API dispatch there looks up ``sys.modules['torch']``, which another thread may be importing)."""
-    q = np.asarray(quat, np.float64)
-    if q.shape[-1:] != (4,):
-        raise ValueError(f"quat_wxyz_to_matrix: expected (..., 4) quaternions, got shape {q.shape}")
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    w, x, y, z = np.moveaxis(q, -1, 0)
-    r = np.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-    ], axis=-1)
-    return r.reshape(q.shape[:-1] + (3, 3))
 
 
 def _read_png(path: pathlib.Path, what: str) -> np.ndarray:

@@ -105,7 +105,7 @@ __all__ = [
     "cam0_wrt_table_path", "camK_path", "camera_dir", "camera_poses_path", "collision_label_path",
     "dex_model_path", "frame_path", "frame_paths", "grasp_label_path", "manifest_path", "missing_frames",
     "model_complete", "model_dir", "model_path", "object_id_list_path", "prepare_root", "read_manifest",
-    "rotation_to_quaternion", "rs_wrt_kn_path", "scene_complete", "scene_dir", "scene_id_for",
+    "quaternion_to_rotation", "rotation_to_quaternion", "rs_wrt_kn_path", "scene_complete", "scene_dir", "scene_id_for",
     "scenes_dir", "split_of", "write_frame", "write_model", "write_scene_static",
 ]
 
@@ -729,6 +729,28 @@ def write_scene_static(root: str | os.PathLike, scene_id: int, object_ids: Any, 
         elif path.exists():  # overwrite=True changed one camera's view count: the old file is stale
             path.unlink()
     return out
+
+
+def quaternion_to_rotation(quaternions: Any) -> np.ndarray:
+    """(..., 4) quaternions (w, x, y, z), any non-zero norm (normalised here) -> (..., 3, 3) float64
+    rotation matrices: the inverse of ``rotation_to_quaternion`` (graspnetAPI's xml convention, ``R @ v``
+    rotates v).
+
+    Plain numpy (scipy's ``Rotation.from_quat`` gives the same matrices), so the data loader's threads can call
+    it: scipy's array-API dispatch looks ``torch`` up in ``sys.modules``, and saw it half imported while
+    another thread imported it (a GPU training run lost to that).
+    """
+    q = np.asarray(quaternions, np.float64)
+    if q.ndim < 1 or q.shape[-1] != 4:
+        raise ValueError(f"quaternion_to_rotation: expected shape (..., 4), got {_checks.shape_str(q.shape)}")
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    r = np.stack([
+        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+    ], axis=-1)
+    return r.reshape(q.shape[:-1] + (3, 3))
 
 
 def rotation_to_quaternion(rotations: Any) -> np.ndarray:
