@@ -40,7 +40,7 @@ def geo(r1, r2):
         m = np.einsum("...ji,...jk->...ik", r1, r2 @ f)
         e.append(np.degrees(np.arccos(np.clip((np.trace(m, axis1=-2, axis2=-1) - 1) / 2, -1, 1))))
     return np.minimum(*e)
-ea, eb, e0, same_seed = [], [], [], []
+ea, eb, e0, pos, same_seed = [], [], [], [], []
 for _ in range(nb):
     b = {k: jnp.asarray(v) for k, v in next(it).items()}
     oa, ob = fa(model, b), fb(model, b)
@@ -53,9 +53,15 @@ for _ in range(nb):
     th = np.pi / 12
     Rt = rl @ rx(kt * th); Ra = rl @ rx(ka * th); Rb = rt @ rx(kb * th)
     ea.append(geo(Rt, Ra)[v]); eb.append(geo(Rt, Rb)[v]); e0.append(geo(Rt, rt @ rx(kt * th))[v])
+    pos.append(a["score"][v] > 0)  # a grasp in this view (score 0: "no grasp", angle class 0 by convention)
 it.close()
-ea, eb, e0 = map(np.concatenate, (ea, eb, e0))
-print(f"step {step}, {len(ea)} supervised seeds (same seeds both ways: {np.mean(same_seed):.3f})")
-for n, e in (("label-frame grouping (training)", ea), ("template grouping (inference)", eb),
+ea, eb, e0, pos = map(np.concatenate, (ea, eb, e0, pos))
+print(f"step {step}, grouping frame {cfg.model.get('grouping_frame', 'label')!r}: {len(ea)} supervised seeds, "
+      f"{int(pos.sum())} with a grasp in the view (score > 0) (same seeds both ways: {np.mean(same_seed):.3f})")
+for n, e in (("training-frame grouping", ea), ("template grouping (inference)", eb),
              ("label angle applied to the template frame", e0)):
-    print(f"  {n}: median {np.median(e):.1f} deg, <= 15 deg {np.mean(e <= 15):.3f}, <= 30 deg {np.mean(e <= 30):.3f}")
+    for sel, m in (("all", np.ones_like(pos)), ("score > 0", pos)):
+        if m.any():
+            x = e[m]
+            print(f"  {n}, {sel}: median {np.median(x):.1f} deg, <= 15 deg {np.mean(x <= 15):.3f}, "
+                  f"<= 30 deg {np.mean(x <= 30):.3f}")

@@ -144,6 +144,8 @@ def _tiny_targets(rng, b, l, k_obj=2):
     ang[rng.uniform(size=ang.shape) < 0.3] = -1
     dep = np.where(ang >= 0, rng.integers(0, 4, (b, l, _V)), -1).astype(np.int8)
     sco = np.where(ang >= 0, rng.integers(1, 11, (b, l, _V)) / 10.0, 0).astype(np.float32)
+    nog = (ang >= 0) & (rng.uniform(size=ang.shape) < 0.3)  # "no grasp" entries, stored as angle 0, depth 0, score 0
+    ang[nog], dep[nog], sco[nog] = 0, 0, 0
     wid = np.where(ang >= 0, rng.uniform(0.01, 0.1, (b, l, _V)), 0).astype(np.float32)
     rots = np.stack([np.linalg.qr(rng.normal(size=(3, 3)))[0] for _ in range(b * k_obj * _V)])
     return {"label_points": pts, "label_mask": np.ones((b, l), bool), "label_object": rng.integers(0, k_obj, (b, l)).astype(np.int32),
@@ -252,7 +254,11 @@ def test_assign_targets_template_frame():
     vv = a_l["view_valid"]
     assert vv.any() and not vv.all()
     np.testing.assert_array_equal(a_t["angle"][~vv], 12)
-    for i, j in zip(*np.nonzero(vv)):
+    # a "no grasp" entry (score 0; the economic labels store angle 0) keeps its class in the template frame
+    nog = vv & (a_l["score"] == 0)
+    assert nog.any() and (vv & ~nog).any()
+    np.testing.assert_array_equal(a_t["angle"][nog], a_l["angle"][nog])
+    for i, j in zip(*np.nonzero(vv & ~nog)):
         ref, err = _np_template_class(a_l["rotation"][i, j], tmpl[vi[i, j]], int(a_l["angle"][i, j]))
         if err < 7.0:
             assert a_t["angle"][i, j] == ref

@@ -36,7 +36,7 @@ What the reference does (iSEE-Laboratory/EconomicGrasp), and where jaxgrasp diff
   ``jaxgrasp.data.econ_targets.frame_targets``; seeds without any label point
   keep the template rotation. ``frame="template"`` (``model.grouping_frame``;
   the configs keep the reference's "label") groups in the template in training too, with the
-  label angles re-expressed in it (``template_angle_class``), so training and
+  label angles of entries with a grasp re-expressed in it (``template_angle_class``), so training and
   inference see the same frame. Note: since only matched views are supervised,
   the extra "no grasp" classes (angle 12, depth 4) are never a training target
   in the reference, and here neither.
@@ -234,7 +234,13 @@ def assign_targets(seed_xyz: jax.Array, seed_mask: jax.Array, view_index: jax.Ar
       frame: the grouping rotation. "label" (the reference): the matched label's
         ``R_pose @ rot(-v_obj, 0)``; the label angles are relative to it.
         "template": ``template[view_index]``, the frame inference groups in;
-        the angle targets are re-expressed in it (``template_angle_class``).
+        the angle targets of entries with a grasp (score > 0) are re-expressed
+        in it (``template_angle_class``); a "no grasp" entry (score 0, which
+        the economic labels store as angle 0, depth 0) keeps class 0, so the
+        head learns one constant there in either frame. (Re-expressing those
+        too, as session 9's version did, turns ~85% of the angle targets of a
+        synthetic set into pose-dependent noise: its angle loss stayed at
+        chance.)
         Measured on a trained demo model: grouped in the label frame in
         training and in the template frame at inference, its predicted
         rotations were a median 25.5 deg off the labels. That is the same
@@ -273,8 +279,12 @@ def assign_targets(seed_xyz: jax.Array, seed_mask: jax.Array, view_index: jax.Ar
     obj = jax.vmap(lambda t, i: t[i])(targets["label_object"], nn)
     rot_lab = jax.vmap(lambda r, o, v: r[o, v])(targets["object_view_rot"], obj, view_index)
     tmpl = template[view_index]
+    score = per_view("label_score")
     if frame == "template":
-        ang = jnp.where(view_valid, template_angle_class(rot_lab, tmpl, jnp.maximum(ang, 0), num_angles), ang)
+        # only entries with a grasp (score > 0) have an angle to re-express: an all-zero view's entry is the
+        # labels' "no grasp" (angle 0, depth 0, score 0), class 0 in whatever frame groups it
+        grasp = view_valid & (score > 0)
+        ang = jnp.where(grasp, template_angle_class(rot_lab, tmpl, jnp.maximum(ang, 0), num_angles), ang)
         rot = tmpl
     else:
         rot = jnp.where(has[..., None, None], rot_lab, tmpl)
@@ -282,7 +292,7 @@ def assign_targets(seed_xyz: jax.Array, seed_mask: jax.Array, view_index: jax.Ar
         "vgraspness": vg,
         "angle": jnp.where(view_valid, ang, num_angles),
         "depth": jnp.where(view_valid, dep, num_depths),
-        "score": jnp.where(view_valid, per_view("label_score"), 0.0),
+        "score": jnp.where(view_valid, score, 0.0),
         "width": jnp.where(view_valid, per_view("label_width"), 0.1),
         "has_label": has, "point_valid": point_valid, "view_valid": view_valid, "valid": valid,
         "rotation": rot, "nearest": nn.astype(jnp.int32),
