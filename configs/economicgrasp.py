@@ -73,11 +73,13 @@ def get_config(variant: str = "") -> ml_collections.ConfigDict:
     c.model.dropout = 0.05
     c.model.group_width = 256  # the grouped-feature encoder's width (mlp1 / local attention / mlp2)
     c.model.match_radius = 0.005  # m: a seed is supervised when its nearest label point is closer (EconomicGrasp)
-    # the training-time grouping rotation: "label" = the reference's (the label's own frame; inference groups
-    # in the template, so the head must learn to be equivariant to the frame's in-plane turn, which a
-    # demo-sized run had not: 25.5 deg median error); "template" = inference's, with the label angles
-    # re-expressed in it (at the demo sizes, 128 seeds, its angle loss stayed at chance for 580 steps)
-    c.model.grouping_frame = "label"
+    # the training-time grouping rotation. "template" (jaxgrasp's default) = the frame inference groups in,
+    # the angles of label entries with a grasp re-expressed in it. "label" = the reference's (the label's own
+    # view frame R_pose @ rot(-v_obj, 0)): its in-plane turn from the template follows the object's pose, and on
+    # the randomly posed synthetic objects a label-frame model's angles are wrong at inference
+    # (demo, thick12: 51 deg median error on the grasps, AP 4.41; template frame 30 deg, AP 5.34; RESULTS.md
+    # session 10). Set "label" to reproduce the reference on GraspNet-1Billion.
+    c.model.grouping_frame = "template"
 
     c.train = ml_collections.ConfigDict()
     c.train.batch_size = 4
