@@ -35,7 +35,7 @@ What the reference does (iSEE-Laboratory/EconomicGrasp), and where jaxgrasp diff
   jittable; ``kernels.grouping.knn`` k = 1) with the host-side arrays of
   ``jaxgrasp.data.econ_targets.frame_targets``; seeds without any label point
   keep the template rotation. ``frame="template"`` (``model.grouping_frame``;
-  the configs keep the reference's "label") groups in the template in training too, with the
+  the configs' default; the function's and the heads' default is the reference's "label") groups in the template in training too, with the
   label angles of entries with a grasp re-expressed in it (``template_angle_class``), so training and
   inference see the same frame. Note: since only matched views are supervised,
   the extra "no grasp" classes (angle 12, depth 4) are never a training target
@@ -241,11 +241,11 @@ def assign_targets(seed_xyz: jax.Array, seed_mask: jax.Array, view_index: jax.Ar
         too, as session 9's version did, turns ~85% of the angle targets of a
         synthetic set into pose-dependent noise: its angle loss stayed at
         chance.)
-        Measured on a trained demo model: grouped in the label frame in
-        training and in the template frame at inference, its predicted
-        rotations were a median 25.5 deg off the labels. That is the same
-        error as the label angle applied unchanged to the template frame: the
-        head had not learned to be equivariant to the frame's in-plane turn.
+        Measured on a trained demo model (randomly posed synthetic objects):
+        grouped in the label frame in training and in the template frame at
+        inference, its predicted rotations of the entries with a grasp were a
+        median 51 deg off the labels (0 deg grouped as in training): the head
+        had not learned to be equivariant to the frame's in-plane turn.
 
     Returns dict (all (B, M) unless noted): vgraspness (B, M, V), angle int32 (12 where
       unmatched), depth int32 (4), score float32 (0), width float32 (0.1 m), has_label
