@@ -8,8 +8,11 @@ and the model's (a parallel jaw: R and R Rx(pi) are one grasp):
   - grouped in the training frame (model.grouping_frame; with "label", the label's own view frame);
   - grouped in the template frame, as ``jaxgrasp.detect`` does;
   - and the label angle applied unchanged to the template frame (what a head that ignores the frame predicts).
-Session 9 (configs/economicgrasp.py:demo, 1,500 steps on a 12-scene thick-object set, label frame): 0.0 /
-25.5 / 25.5 deg median.
+Each row is printed for all supervised seeds and for those with a grasp in their view (score > 0; a score-0
+entry is the labels' "no grasp", class 0 by convention, and its angle means nothing). Session 10
+(configs/economicgrasp.py:demo on a 12-scene thick-object set, median error on the grasps): label frame, 1,500
+steps: 0.0 deg grouped as in training, 51.4 deg as at inference; template frame, 1,500 steps: 30.0 deg both
+ways; template frame, 4,000 steps: 15.0 deg both ways (bench/RESULTS.md).
 """
 import sys
 

@@ -238,9 +238,9 @@ def assign_targets(seed_xyz: jax.Array, seed_mask: jax.Array, view_index: jax.Ar
         in it (``template_angle_class``); a "no grasp" entry (score 0, which
         the economic labels store as angle 0, depth 0) keeps class 0, so the
         head learns one constant there in either frame. (Re-expressing those
-        too, as session 9's version did, turns ~85% of the angle targets of a
-        synthetic set into pose-dependent noise: its angle loss stayed at
-        chance.)
+        too turns ~85% of the angle targets of a synthetic set into
+        pose-dependent noise: an earlier version did, and its angle loss
+        stayed at chance.)
         Measured on a trained demo model (randomly posed synthetic objects):
         grouped in the label frame in training and in the template frame at
         inference, its predicted rotations of the entries with a grasp were a
