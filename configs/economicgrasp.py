@@ -18,7 +18,8 @@ Variants:
   gpu      the reference sizes trained on the GPU machine on configs/synth.py:medium (100
            training scenes, 1,600 frames; generated into $JAXGRASP_CACHE on first use):
            10 epochs at batch 4 (4,000 steps), 8 loader threads, evaluation of the 30 test
-           scenes' realsense frames (8 a scene) beside the baseline and the oracle. Resumes
+           scenes' realsense frames (8 a scene) beside the baseline and the oracle, a 1 cm
+           supervision radius (medium's labels are 1 cm apart). Resumes
            from its workdir: run it again after a time limit until it finishes.
   small    tiny capacities for a CPU smoke run: 2048 points, 64 seeds, a narrow backbone
            (INIT_DIM 8, planes 8-16, 32 output channels), batch 2, 40 steps, XLA
@@ -119,6 +120,9 @@ def get_config(variant: str = "") -> ml_collections.ConfigDict:
     if variant == "gpu":
         c.data.synth_variant = "medium"
         c.data.label_capacity = 4096  # medium's 1 cm label grid leaves ~2,000 label points near a frame's cloud
+        # match at the label grid's spacing: at the reference's 5 mm (made for GraspNet's dense labels) 9.5% of the
+        # seeds a batch were supervised on medium (session 9, H100); the CPU demo runs on thick12 used 1 cm
+        c.model.match_radius = 0.01
         c.data.workers = 8
         c.data.prefetch = 4
         c.train.epochs = 10
