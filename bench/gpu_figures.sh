@@ -2,6 +2,7 @@
 # The GPU figures still to be recorded in bench/RESULTS.md (issues 5, 6, 8, 9), one command each,
 # in the order of their cost. Run on the GPU machine from the repo root; each step has its own time
 # limit so a slow one cannot take the others' time. Output: bench/gpu_figures_<date>/<step>.txt.
+# The machine lacks some packages: `bash bench/gpu_wheels.sh` here first, carry .whl, install it there (its header).
 #   bash bench/gpu_figures.sh [step ...]     # steps: fps eval train msgeo agreement (default), medium econ refs table3
 # (medium / econ / refs: the issue 8 training run and its baseline / oracle; table3: issue 9's ablation; several calls of at most $LIMIT s each;
 #  each resumes)

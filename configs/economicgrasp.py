@@ -17,7 +17,7 @@ Variants:
            supervision radius (tiny's labels are 2.5 cm apart).
   gpu      the reference sizes trained on the GPU machine on configs/synth.py:medium (100
            training scenes, 1,600 frames; generated into $JAXGRASP_CACHE on first use):
-           10 epochs at batch 4 (4,000 steps), 8 loader threads, evaluation of the 30 test
+           20 epochs at batch 4 (8,000 steps, ~10 min on an H100), 8 loader threads, evaluation of the 30 test
            scenes' realsense frames (8 a scene) beside the baseline and the oracle, a 1 cm
            supervision radius (medium's labels are 1 cm apart). Resumes
            from its workdir: run it again after a time limit until it finishes.
@@ -125,7 +125,7 @@ def get_config(variant: str = "") -> ml_collections.ConfigDict:
         c.model.match_radius = 0.01
         c.data.workers = 8
         c.data.prefetch = 4
-        c.train.epochs = 10
+        c.train.epochs = 20  # the measured recipe: AP x100 66.42 on medium's test frames (RESULTS.md, session 11)
         c.train.checkpoint_every = 250
         c.train.log_every = 50
         c.train.progress = False  # a log line every log_every steps instead (logs of time-limited runs)

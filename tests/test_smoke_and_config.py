@@ -38,8 +38,8 @@ def test_config_load_variants_and_overrides(tmp_path):
 
 def test_gpu_training_config_and_its_synthetic_set_agree():
     """configs/economicgrasp.py:gpu trains on configs/synth.py:medium: the real training split's 100
-    scenes, derived labels (the targets) on the frames its docstrings count (1,600), 10 epochs at
-    batch 4 = 4,000 steps, and evaluation frames that exist in the set."""
+    scenes, derived labels (the targets) on the frames its docstrings count (1,600), 20 epochs at
+    batch 4 = 8,000 steps, and evaluation frames that exist in the set."""
     import math
 
     gpu = config_lib.load_config(str(REPO / "configs" / "economicgrasp.py") + ":gpu")
@@ -47,7 +47,7 @@ def test_gpu_training_config_and_its_synthetic_set_agree():
     assert med.labels and med.derived and med.scenes.train == 100
     frames = med.scenes.train * len(med.cameras) * math.ceil(med.num_views / med.derived_view_stride)
     assert frames == 1600
-    assert math.ceil(gpu.train.epochs * frames / gpu.train.batch_size) == 4000
+    assert math.ceil(gpu.train.epochs * frames / gpu.train.batch_size) == 8000
     assert gpu.eval.ann_stride < med.num_views and gpu.eval.camera in med.cameras
     # the Table III rows on the same set and loader, with the paper's per-row schedule
     for row in ("base", "ms", "geo", "msgeo"):
