@@ -56,15 +56,19 @@ for s in "${steps[@]}"; do
         table3)  # issue 9: the four Table III rows on ${SET:-medium} (medium_clean: clean depth), same budget;
             # msgeo = stage 2 fine-tuned from the ms run (stage 1). EPOCHS overrides the rows' epochs
             # (a smaller equal budget). Resumes; a finished row (DONE) is skipped. Rerun until all are DONE.
+            # ROWS: a subset in order (a bare machine a session: "ms msgeo" in one, "base geo" in another);
+            # EVAL_STRIDE: every n-th test frame (eval.ann_stride); REFS=0: no baseline / oracle on the base row.
             S="${SET:-medium}"
             end=$((SECONDS + ${LIMIT:-560}))
-            for row in base ms geo msgeo; do
+            for row in ${ROWS:-base ms geo msgeo}; do
                 W="$JAXGRASP_CACHE/runs/t3-$S-${EPOCHS:-paper}-$row"
                 [ -f "$W/DONE" ] && { echo "$row: done"; continue; }
                 extra=("data.synth_variant=$S")
                 [ -n "${EPOCHS:-}" ] && extra+=("train.epochs=$EPOCHS")
                 [ "$row" = msgeo ] && extra+=("train.init_from=$JAXGRASP_CACHE/runs/t3-$S-${EPOCHS:-paper}-ms")
-                [ "$row" != base ] && extra+=("eval.references=()")  # baseline / oracle: once, with the base row
+                [ -n "${EVAL_STRIDE:-}" ] && extra+=("eval.ann_stride=$EVAL_STRIDE")
+                # baseline / oracle: once, with the base row
+                { [ "$row" != base ] || [ "${REFS:-1}" = 0 ]; } && extra+=("eval.references=()")
                 left=$((end - SECONDS)); [ "$left" -lt 60 ] && { echo "$row: no time left"; break; }
                 timeout "$left" python -m jaxgrasp.train --config "configs/msgeograsp.py:$row-gpu" \
                     --workdir "$W" "${extra[@]}" && touch "$W/DONE"
