@@ -120,12 +120,11 @@ def get_config(variant: str = "") -> ml_collections.ConfigDict:
     if variant == "gpu":
         c.data.synth_variant = "medium"
         c.data.label_capacity = 4096  # medium's 1 cm label grid leaves ~2,000 label points near a frame's cloud
-        # match at the label grid's spacing: at the reference's 5 mm (made for GraspNet's dense labels) 9.5% of the
-        # seeds a batch were supervised on medium (session 9, H100); the CPU demo runs on thick12 used 1 cm
+        # match at the label grid's spacing (the reference's 5 mm was made for GraspNet's dense labels)
         c.model.match_radius = 0.01
         c.data.workers = 8
         c.data.prefetch = 4
-        c.train.epochs = 20  # the measured recipe: AP x100 66.42 on medium's test frames (RESULTS.md, session 11)
+        c.train.epochs = 20  # the measured recipe: AP x100 66.42 on medium's test frames (bench/RESULTS.md, 2026-12-14)
         c.train.checkpoint_every = 250
         c.train.log_every = 50
         c.train.progress = False  # a log line every log_every steps instead (logs of time-limited runs)
