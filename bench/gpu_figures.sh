@@ -58,6 +58,8 @@ for s in "${steps[@]}"; do
             # (a smaller equal budget). Resumes; a finished row (DONE) is skipped. Rerun until all are DONE.
             # ROWS: a subset in order (a bare machine a session: "ms msgeo" in one, "base geo" in another);
             # EVAL_STRIDE: every n-th test frame (eval.ann_stride); REFS=0: no baseline / oracle on the base row.
+            # DETECT=1: no scoring on the GPU machine (eval.enabled=False); `jaxgrasp.detect` writes the test
+            # frames' dump (ANNS: frame ids, default all) to $OUT/t3-<set>-<row>/dump, scored elsewhere.
             S="${SET:-medium}"
             end=$((SECONDS + ${LIMIT:-560}))
             for row in ${ROWS:-base ms geo msgeo}; do
@@ -67,12 +69,20 @@ for s in "${steps[@]}"; do
                 [ -n "${EPOCHS:-}" ] && extra+=("train.epochs=$EPOCHS")
                 [ "$row" = msgeo ] && extra+=("train.init_from=$JAXGRASP_CACHE/runs/t3-$S-${EPOCHS:-paper}-ms")
                 [ -n "${EVAL_STRIDE:-}" ] && extra+=("eval.ann_stride=$EVAL_STRIDE")
+                [ "${DETECT:-0}" = 1 ] && extra+=("eval.enabled=False")
                 # baseline / oracle: once, with the base row
                 { [ "$row" != base ] || [ "${REFS:-1}" = 0 ]; } && extra+=("eval.references=()")
                 left=$((end - SECONDS)); [ "$left" -lt 60 ] && { echo "$row: no time left"; break; }
                 timeout "$left" python -m jaxgrasp.train --config "configs/msgeograsp.py:$row-gpu" \
                     --workdir "$W" "${extra[@]}" && touch "$W/DONE"
                 mkdir -p "$OUT/t3-$S-$row"; cp "$W"/config.json "$W"/metrics.jsonl "$W"/eval.jsonl "$OUT/t3-$S-$row/" 2>/dev/null
+                if [ "${DETECT:-0}" = 1 ] && [ -f "$W/DONE" ]; then
+                    left=$((end - SECONDS))
+                    timeout "$left" python -m jaxgrasp.detect --workdir "$W" --root "$JAXGRASP_CACHE/$S" \
+                        --dump "$W/dump" --split all --camera realsense ${ANNS:+--anns $ANNS} --skip-existing --quiet \
+                        || rm -f "$W/DONE"  # incomplete: the next call resumes the dump (--skip-existing)
+                    cp -r "$W/dump" "$OUT/t3-$S-$row/" 2>/dev/null
+                fi
                 [ -f "$W/DONE" ] || break  # out of time: the next call resumes this row
             done ;;
         agreement)  # issue 5: analytic vs MJX agreement on a larger sample
