@@ -720,21 +720,6 @@ def refine_centres(translations: Any, rotations: Any, widths: Any, depths: Any, 
         yc = np.where(hit, (np.where(hit, lo, 0).astype(np.float64) + np.where(hit, hi, 0)) / 2, 0.0)
         out[sel] += yc[:, None] * r[sel, :, 1]
     return out
-    p32 = p.astype(np.float32)
-    for s in range(0, g, chunk):
-        e = min(g, s + chunk)
-        # local = R^T (p - t): (c, P, 3)
-        loc = np.einsum("cji,cpj->cpi", r[s:e].astype(np.float32), p32[None] - t[s:e, None].astype(np.float32))
-        x, y, z = loc[..., 0], loc[..., 1], loc[..., 2]
-        hw = (w[s:e] / 2)[:, None]
-        dd = d[s:e, None]
-        m = (np.abs(z) < height / 2) & (x > dd - finger_length) & (x < dd) & (y > -hw) & (y < hw)
-        lo = np.where(m, y, np.inf).min(axis=1)
-        hi = np.where(m, y, -np.inf).max(axis=1)
-        hit = m.any(axis=1)
-        yc = np.where(hit, (np.where(hit, lo, 0).astype(np.float64) + np.where(hit, hi, 0)) / 2, 0.0)
-        out[s:e] += yc[:, None] * r[s:e, :, 1]
-    return out
 
 
 def _project(p: np.ndarray, k: np.ndarray) -> np.ndarray:
