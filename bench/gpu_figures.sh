@@ -33,9 +33,10 @@ for s in "${steps[@]}"; do
         msgeo)  # issue 9: latency of base vs MSGeoGrasp on the same card (paper: +2.3% to +6.0%)
             timeout "${LIMIT_MSGEO:-500}" python bench/bench_train.py --root "$ROOT" --backbones minkunet \
                 --compare configs/msgeograsp.py:msgeo ;;
-        medium)  # issue 8: the GPU training set (configs/synth.py:medium) into the cache (resumable)
-            timeout "${LIMIT:-560}" python -m jaxgrasp.synth --config configs/synth.py:medium \
-                --out "$JAXGRASP_CACHE/medium" --quiet ;;
+        medium)  # issues 8, 9: the GPU training set (configs/synth.py:${SET:-medium}; SET=medium_clean: clean
+            # depth) into the cache (resumable)
+            timeout "${LIMIT:-560}" python -m jaxgrasp.synth --config "configs/synth.py:${SET:-medium}" \
+                --out "$JAXGRASP_CACHE/${SET:-medium}" --quiet ;;
         econ)  # issue 8: EconomicGrasp on medium (resumes from its workdir; rerun until the AP table comes)
             W="$JAXGRASP_CACHE/runs/${ECON_RUN:-econ-gpu}"  # ECON_RUN: another run folder (an A/B beside it)
             timeout "${LIMIT:-560}" python -m jaxgrasp.train --config configs/economicgrasp.py:gpu --workdir "$W" \

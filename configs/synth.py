@@ -18,7 +18,8 @@ Variants:
          ones lying on the table have no collision-free grasp), 8 views a
          camera (spread over the same arc as 256) at 640x360, tiny's SDF size,
          grasp points every LABEL_SPACING_MEDIUM m, derived labels on every
-         frame (1,600 training frames); one worker process a core.
+         frame (1,600 training frames; graspness and economic labels, not
+         HGGD's); one worker process a core.
   clean  (suffix, e.g. ``tiny_clean``): the same without depth noise.
 """
 
@@ -69,6 +70,7 @@ def get_config(variant: str = "") -> ml_collections.ConfigDict:
     # derived labels per frame (GSNet graspness, EconomicGrasp economic labels, HGGD 2-D labels)
     c.derived = True
     c.derived_view_stride = 1  # frames 0, stride, 2 stride, ... of each camera
+    c.derived_kinds = ("graspness", "economic", "hggd")  # jaxgrasp.data.derived.DERIVED_KINDS: which to make
     if base == "small":
         c.scenes = ml_collections.ConfigDict({"train": 4, "test_seen": 3, "test_similar": 3, "test_novel": 3})
     elif base == "tiny":
@@ -94,6 +96,10 @@ def get_config(variant: str = "") -> ml_collections.ConfigDict:
         c.sdf_max_cells = 2 ** 19
         c.label_spacing = LABEL_SPACING_MEDIUM
         c.derived_view_stride = 1
+        # the set EconomicGrasp / MSGeoGrasp train on, which read graspness and the economic labels:
+        # HGGD's 2-D labels were 85% of a frame's derived-label time and the derived phase ~40% of the
+        # set's ~550 s on an H100 (bench/RESULTS.md, 2026-12-14); configs/synth.py:small has them
+        c.derived_kinds = ("graspness", "economic")
         c.workers = max(2, os.cpu_count() or 1)
     if suffix == "clean":
         c.depth_noise = False

@@ -25,9 +25,10 @@ each resumable (a rerun skips what is complete):
    rerun needs no re-settling.
 5. derived labels (``derived = True``, needs ``labels``), one scene a task,
    after the collision labels: GSNet graspness, EconomicGrasp's economic
-   labels and HGGD's 2-D labels (``jaxgrasp.data.derived.write_frame_derived``)
-   for frames ``0, derived_view_stride, 2 derived_view_stride, ...`` of every
-   camera (the economic file is one per scene).
+   labels and HGGD's 2-D labels (``derived_kinds``, default all three;
+   ``jaxgrasp.data.derived.write_frame_derived``) for frames ``0,
+   derived_view_stride, 2 derived_view_stride, ...`` of every camera (the
+   economic file is one per scene).
 
 Usage::
 
@@ -123,6 +124,9 @@ def _check_config(cfg) -> None:
         raise ValueError(f"{where}: derived must be True or False, got {cfg.derived!r}")
     if cfg.derived and not cfg.labels:
         raise ValueError(f"{where}: derived = True needs labels = True (the derived labels are made from them)")
+    from jaxgrasp.data import derived
+
+    derived.check_derived_kinds(cfg.get("derived_kinds", derived.DERIVED_KINDS), f"{where}: derived_kinds")
     if isinstance(cfg.derived_view_stride, bool) or not isinstance(cfg.derived_view_stride, int) \
             or cfg.derived_view_stride < 1:
         raise ValueError(f"{where}: derived_view_stride must be an int >= 1, got {cfg.derived_view_stride!r}")
@@ -312,23 +316,33 @@ def derived_frames(cfg) -> list[tuple[str, int]]:
     return [(c, a) for c in cfg.cameras for a in range(0, cfg.num_views, cfg.derived_view_stride)]
 
 
+def derived_kinds(cfg) -> tuple[str, ...]:
+    """The derived label kinds ``cfg`` asks for (``derived_kinds``; all of
+    ``derived.DERIVED_KINDS`` for a config without the key)."""
+    from jaxgrasp.data import derived
+
+    return derived.check_derived_kinds(cfg.get("derived_kinds", derived.DERIVED_KINDS), "derived_kinds")
+
+
 def make_derived(root: str, scene_id: int, cfg_dict: dict) -> dict[str, Any]:
-    """Write the derived labels (graspness, economic, HGGD 2-D) of one scene's
-    selected frames (``derived_frames``), skipping complete frames. Returns
-    {"scene_id", "written" (frames), "seconds"}."""
+    """Write the derived labels (``derived_kinds``: graspness, economic, HGGD 2-D)
+    of one scene's selected frames (``derived_frames``), skipping complete frames.
+    Returns {"scene_id", "written" (frames), "seconds"}."""
     import ml_collections
 
     from jaxgrasp.data import derived, graspnet
 
     cfg = ml_collections.ConfigDict(cfg_dict)
+    kinds = derived_kinds(cfg)
     t0 = time.perf_counter()
-    todo = [(c, a) for c, a in derived_frames(cfg) if not derived.frame_derived_complete(root, scene_id, c, a)]
+    todo = [(c, a) for c, a in derived_frames(cfg)
+            if not derived.frame_derived_complete(root, scene_id, c, a, kinds)]
     if todo:
         r = graspnet.GraspNetRoot(root)
         src = derived.scene_grasp_source(r, scene_id)
-        pts = [r.load_model_points(o.object_id) for o in src.objects]
+        pts = [r.load_model_points(o.object_id) for o in src.objects] if "hggd" in kinds else None
         for c, a in todo:
-            derived.write_frame_derived(r, scene_id, c, a, scene=src, model_points=pts)
+            derived.write_frame_derived(r, scene_id, c, a, scene=src, model_points=pts, kinds=kinds)
     return {"scene_id": scene_id, "written": len(todo), "seconds": time.perf_counter() - t0}
 
 
@@ -427,6 +441,7 @@ def make_scene(root: str, plan: ScenePlan, cfg_dict: dict) -> dict[str, Any]:
             "noise_s": t_noise, "write_s": t_write, "wall_s": time.perf_counter() - t0}
 
 
+_ALL_DERIVED = ("graspness", "economic", "hggd")  # jaxgrasp.data.derived.DERIVED_KINDS (checked in a test)
 _NOT_IN_MANIFEST = ("workers", "label_devices", "label_threads_per_device")
 """Config fields that choose where the work runs, not what is written: a root made with other
 values of them is the same dataset (and resumes)."""
@@ -520,7 +535,8 @@ def run(cfg, out: str | os.PathLike, *, overwrite: bool = False, quiet: bool = F
     # the manifest is what the data depends on: not the number of worker processes
     manifest = {"generator": "jaxgrasp.synth",
                 "config": {k: v for k, v in _cfg_dict(cfg).items() if k not in _NOT_IN_MANIFEST
-                           and not (k == "min_object_thickness" and not v)}}  # 0: as roots made before the key
+                           and not (k == "min_object_thickness" and not v)  # 0: as roots made before the key
+                           and not (k == "derived_kinds" and tuple(v) == _ALL_DERIVED)}}  # all: the same
     root = layout.prepare_root(out, manifest, overwrite=overwrite)
     plans = plan_scenes(cfg)
     used = sorted({i for p in plans for i in p.object_ids})
@@ -633,7 +649,8 @@ def run(cfg, out: str | os.PathLike, *, overwrite: bool = False, quiet: bool = F
         from jaxgrasp.data import derived
 
         stats["complete"] = stats["complete"] and all(
-            derived.frame_derived_complete(root, p.scene_id, c, a) for p in plans for c, a in derived_frames(cfg))
+            derived.frame_derived_complete(root, p.scene_id, c, a, derived_kinds(cfg))
+            for p in plans for c, a in derived_frames(cfg))
     (root / SUMMARY_NAME).write_text(json.dumps(stats, indent=2) + "\n")
     return stats
 

@@ -464,6 +464,31 @@ def test_write_frame_derived_end_to_end(tiny_root):
     assert D.frame_derived_complete(root, 7, "kinect", 0)
 
 
+def test_write_frame_derived_kinds(tiny_root, tmp_path):
+    """kinds: only the asked labels are written, and completeness is judged on them alone."""
+    import shutil
+
+    root = tmp_path / "root"
+    shutil.copytree(tiny_root, root)
+    for d in (D.GRASPNESS_DIR, D.HGGD_DIR, D.ECONOMIC_DIR):
+        shutil.rmtree(root / d, ignore_errors=True)
+    assert set(D.frame_derived_paths(root, 7, "kinect", 0, ("hggd",))) == {"hggd", "hggd_info"}
+    paths = D.write_frame_derived(root, 7, "kinect", 0, kinds=("graspness", "economic"))
+    assert set(paths) == {"graspness", "graspness_mask", "economic"}
+    assert all(p.is_file() for p in paths.values())
+    assert not D.hggd_path(root, 7, "kinect", 0).exists() and not D.hggd_info_path(root, 7, "kinect", 0).exists()
+    assert D.frame_derived_complete(root, 7, "kinect", 0, ("graspness", "economic"))
+    assert not D.frame_derived_complete(root, 7, "kinect", 0)  # all three: HGGD's are missing
+    g, mask = D.read_graspness(root, 7, "kinect", 0)
+    np.testing.assert_allclose(g, D.point_graspness(D.frame_grasp_source(root, 7, "kinect", 0)).graspness,
+                               rtol=1e-6)
+    D.write_frame_derived(root, 7, "kinect", 0, kinds=("hggd",))  # the rest, later
+    assert D.frame_derived_complete(root, 7, "kinect", 0)
+    for bad in ((), ("graspness", "graspness"), ("normals",), 3):
+        with pytest.raises(ValueError, match="write_frame_derived: derived kinds must be a non-empty tuple"):
+            D.write_frame_derived(root, 7, "kinect", 0, kinds=bad)
+
+
 def test_errors(tiny_root, tmp_path):
     with pytest.raises(ValueError, match="collision of the scores' shape"):
         D.label_point_graspness(np.zeros((2, 3, 2, 2), np.float32), np.zeros((2, 3, 2), bool))

@@ -163,6 +163,22 @@ def test_other_config_in_same_root_refused(clean_root, capsys):
     out, _ = clean_root
     rc = synth.main(["--config", f"{CONFIG}:tiny_clean", "--out", str(out), "--quiet", "num_views=4"])
     assert rc == 2 and "manifest" in capsys.readouterr().err
+    # every derived kind (the default) is left out of the manifest, as in roots made before the key;
+    # a subset is a different dataset
+    assert "derived_kinds" not in layout.read_manifest(out)["config"]
+    rc = synth.main(["--config", f"{CONFIG}:tiny_clean", "--out", str(out), "--quiet",
+                     "derived_kinds=('graspness', 'economic')"])
+    assert rc == 2 and "manifest" in capsys.readouterr().err
+
+
+def test_derived_kinds_config():
+    assert synth._ALL_DERIVED == derived.DERIVED_KINDS
+    assert synth.derived_kinds(_cfg("tiny")) == derived.DERIVED_KINDS
+    # the GPU training set makes what EconomicGrasp / MSGeoGrasp read, not HGGD's 2-D labels
+    assert synth.derived_kinds(config_lib.load_config(f"{CONFIG}:medium")) == ("graspness", "economic")
+    for bad in ("()", "('graspness', 'graspness')", "('normals',)"):
+        with pytest.raises(ValueError, match="derived_kinds: derived kinds must be a non-empty tuple"):
+            synth._check_config(config_lib.apply_overrides(_cfg("tiny"), [f"derived_kinds={bad}"]))
 
 
 def test_plans_deterministic_and_in_the_real_numbering():

@@ -154,7 +154,7 @@ __all__ = [
     "graspness_path", "write_graspness", "read_graspness", "graspness_image",
     "economic_path", "write_economic_labels", "read_economic_labels",
     "hggd_path", "hggd_info_path", "write_hggd_labels", "read_hggd_labels",
-    "frame_derived_paths", "frame_derived_complete", "write_frame_derived",
+    "DERIVED_KINDS", "check_derived_kinds", "frame_derived_paths", "frame_derived_complete", "write_frame_derived",
 ]
 
 GSNET_FRIC_THRESH = 0.8
@@ -172,6 +172,10 @@ HGGD_HEIGHT = 0.02
 ECONOMIC_DIR = "economic_grasp_label_300views"
 GRASPNESS_DIR = "graspness"
 HGGD_DIR = "hggd_label"
+DERIVED_KINDS = ("graspness", "economic", "hggd")
+"""The derived label kinds ``write_frame_derived`` makes: GSNet's point graspness (per frame),
+EconomicGrasp's economic labels (per scene) and HGGD's 2-D labels (per frame)."""
+_KIND_FILES = {"graspness": ("graspness", "graspness_mask"), "economic": ("economic",), "hggd": ("hggd", "hggd_info")}
 _HGGD_KEYS = ("centers_2d", "opens_2d", "thetas_rad", "gammas_rad", "betas_rad", "widths_2d", "heights_2d",
               "scores_from_6d", "object_ids", "center_z_depths")
 _ECON_KEYS = ("points", "rotations", "depth", "scores", "widths", "pointid", "vgraspness", "topview")
@@ -1124,38 +1128,67 @@ def read_hggd_labels(root: str | os.PathLike, scene_id: int, camera: str, ann_id
     return z
 
 
-def frame_derived_paths(root: str | os.PathLike, scene_id: int, camera: str, ann_id: int) -> dict[str, pathlib.Path]:
-    """The files ``write_frame_derived`` writes: graspness (.npy and _mask.npz),
-    economic (per scene), hggd (.npz and info .json)."""
+def check_derived_kinds(kinds: Any, where: str) -> tuple[str, ...]:
+    """``kinds`` as a tuple when it is a non-empty sequence of distinct names of
+    ``DERIVED_KINDS``; ValueError naming ``where`` otherwise."""
+    k = (kinds,) if isinstance(kinds, str) else tuple(kinds) if isinstance(kinds, (tuple, list)) else None
+    if not k or any(x not in DERIVED_KINDS for x in k) or len(set(k)) != len(k):
+        raise ValueError(f"{where}: derived kinds must be a non-empty tuple of distinct names from {DERIVED_KINDS}, "
+                         f"got {kinds!r}")
+    return k
+
+
+def frame_derived_paths(root: str | os.PathLike, scene_id: int, camera: str, ann_id: int,
+                        kinds: Sequence[str] = DERIVED_KINDS) -> dict[str, pathlib.Path]:
+    """The files ``write_frame_derived`` writes for ``kinds`` (default all):
+    graspness (.npy and _mask.npz), economic (per scene), hggd (.npz and info .json)."""
+    kinds = check_derived_kinds(kinds, "frame_derived_paths")
     g = graspness_path(root, scene_id, camera, ann_id)
-    return {"graspness": g, "graspness_mask": _mask_path(g), "economic": economic_path(root, scene_id),
-            "hggd": hggd_path(root, scene_id, camera, ann_id),
-            "hggd_info": hggd_info_path(root, scene_id, camera, ann_id)}
+    every = {"graspness": g, "graspness_mask": _mask_path(g), "economic": economic_path(root, scene_id),
+             "hggd": hggd_path(root, scene_id, camera, ann_id),
+             "hggd_info": hggd_info_path(root, scene_id, camera, ann_id)}
+    return {name: every[name] for k in kinds for name in _KIND_FILES[k]}
 
 
-def frame_derived_complete(root: str | os.PathLike, scene_id: int, camera: str, ann_id: int) -> bool:
-    """True when every file of ``frame_derived_paths`` exists and is non-empty."""
+def frame_derived_complete(root: str | os.PathLike, scene_id: int, camera: str, ann_id: int,
+                           kinds: Sequence[str] = DERIVED_KINDS) -> bool:
+    """True when every file of ``frame_derived_paths(..., kinds)`` exists and is non-empty."""
     return all(p.is_file() and p.stat().st_size > 0 for p in frame_derived_paths(root, scene_id, camera,
-                                                                                 ann_id).values())
+                                                                                 ann_id, kinds).values())
 
 
 def write_frame_derived(root: str | os.PathLike | GraspNetRoot, scene_id: int, camera: str, ann_id: int, *,
                         overwrite: bool = False, scene: SceneSource | None = None,
                         model_points: Sequence[np.ndarray] | None = None,
-                        visible_thresh: float | None = None) -> dict[str, pathlib.Path]:
-    """Compute and write a frame's three derived labels (skipped when
-    ``frame_derived_complete`` unless ``overwrite``); the scene's economic file
-    is written when missing (or with ``overwrite``).
+                        visible_thresh: float | None = None,
+                        kinds: Sequence[str] = DERIVED_KINDS) -> dict[str, pathlib.Path]:
+    """Compute and write a frame's derived labels of ``kinds`` (default all three;
+    skipped when ``frame_derived_complete`` for them unless ``overwrite``); the
+    scene's economic file is written when missing (or with ``overwrite``).
 
     scene / model_points: reuse across a scene's frames (``scene_grasp_source``
-    and the objects' ``GraspNetRoot.load_model_points``, scene order).
-    Returns ``frame_derived_paths``. Errors of the readers propagate
-    (FileNotFoundError for missing label files, ValueError for bad ones).
+    and the objects' ``GraspNetRoot.load_model_points``, scene order; the model
+    points serve HGGD's labels only).
+    Returns ``frame_derived_paths`` of ``kinds``. Errors of the readers propagate
+    (FileNotFoundError for missing label files, ValueError for bad ones; ValueError
+    for bad kinds).
     """
+    kinds = check_derived_kinds(kinds, "write_frame_derived")
     r = _as_root(root)
-    paths = frame_derived_paths(r.root, scene_id, camera, ann_id)
-    if not overwrite and frame_derived_complete(r.root, scene_id, camera, ann_id):
+    paths = frame_derived_paths(r.root, scene_id, camera, ann_id, kinds)
+    if not overwrite and frame_derived_complete(r.root, scene_id, camera, ann_id, kinds):
         return paths
+    src = frame_grasp_source(r, scene_id, camera, ann_id, scene=scene)
+    if "graspness" in kinds:
+        write_graspness(r.root, scene_id, camera, ann_id, point_graspness(src))
+    if "economic" in kinds and (overwrite or not paths["economic"].is_file()):
+        write_economic_labels(r.root, scene_id, economic_labels(src.scene))
+    if "hggd" in kinds:
+        if model_points is None:
+            model_points = [r.load_model_points(o.object_id) for o in src.objects]
+        write_hggd_labels(r.root, scene_id, camera, ann_id,
+                          hggd_labels(src, model_points, visible_thresh=visible_thresh))
+    return paths
     src = frame_grasp_source(r, scene_id, camera, ann_id, scene=scene)
     write_graspness(r.root, scene_id, camera, ann_id, point_graspness(src))
     if overwrite or not paths["economic"].is_file():
