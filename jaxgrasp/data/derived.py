@@ -1189,12 +1189,3 @@ def write_frame_derived(root: str | os.PathLike | GraspNetRoot, scene_id: int, c
         write_hggd_labels(r.root, scene_id, camera, ann_id,
                           hggd_labels(src, model_points, visible_thresh=visible_thresh))
     return paths
-    src = frame_grasp_source(r, scene_id, camera, ann_id, scene=scene)
-    write_graspness(r.root, scene_id, camera, ann_id, point_graspness(src))
-    if overwrite or not paths["economic"].is_file():
-        write_economic_labels(r.root, scene_id, economic_labels(src.scene))
-    if model_points is None:
-        model_points = [r.load_model_points(o.object_id) for o in src.objects]
-    write_hggd_labels(r.root, scene_id, camera, ann_id,
-                      hggd_labels(src, model_points, visible_thresh=visible_thresh))
-    return paths
