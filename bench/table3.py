@@ -1,0 +1,129 @@
+"""Issue 9's Table III from the GPU machine's detection dumps: score, tabulate, check the paper's ordering.
+
+``bash bench/gpu_figures.sh table3`` with ``DETECT=1 ANNS="0 2 4 6"`` brings back, for each trained row,
+``<results>/t3-<set>-<row>/`` with ``dump/`` (the test frames' grasps), ``config.json`` and ``metrics.jsonl``.
+This script scores each dump on a root holding the same test scenes (made on this machine: ``python -m
+jaxgrasp.synth --config configs/synth.py:<set> --out R --overwrite scenes.train=0 labels=False derived=False``),
+caches the result as ``t3-<set>-<row>/ap.json``, and prints one table a set::
+
+    python bench/table3.py --results DIR [DIR ...] --root medium=R1 --root medium_clean=R2 \\
+        [--ref "antipodal baseline=medium:J1"] [--anns 0 2 4 6]
+
+``--ref LABEL=SET:JSON``: a reference row (an ``jaxgrasp.evaluate`` JSON scored on the same frames) under that
+set's table. Rows: base (EconomicGrasp), +MS, +Geo, +MS+Geo (MSGeoGrasp, stage 2). The check printed under each
+table is the paper's ordering on AP (all splits): +MS+Geo >= +MS >= base, and whether +Geo helps (the paper saw it
+hurt on noisy depth).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+from typing import Any, Sequence
+
+ROWS = (("base", "base (EconomicGrasp)"), ("ms", "+MS"), ("geo", "+Geo"), ("msgeo", "+MS+Geo (MSGeoGrasp)"))
+SPLITS = ("seen", "similar", "novel", "all")
+
+
+def _row_dirs(results: Sequence[pathlib.Path]) -> dict[tuple[str, str], pathlib.Path]:
+    """(set, row) -> its folder, from the t3-<set>-<row> folders under each results folder (a later one wins)."""
+    out = {}
+    names = {r for r, _ in ROWS}
+    for res in results:
+        for d in sorted(pathlib.Path(res).glob("t3-*")):
+            set_name, _, row = d.name[3:].rpartition("-")
+            if row in names and (d / "dump").is_dir():
+                out[(set_name, row)] = d
+    return out
+
+
+def _score(d: pathlib.Path, root: str, anns: Sequence[int] | None) -> dict[str, Any]:
+    from jaxgrasp.evaluate import evaluate
+
+    cached = d / "ap.json"
+    if cached.is_file():
+        r = json.loads(cached.read_text())
+        if r.get("root") == str(pathlib.Path(root)) and r.get("anns") == (list(anns) if anns else None):
+            return r
+    r = evaluate(root, str(d / "dump"), "realsense", "all", anns=anns, quiet=True)
+    r["anns"] = list(anns) if anns else None
+    cached.write_text(json.dumps(r, indent=2) + "\n")
+    return r
+
+
+def _train_summary(d: pathlib.Path) -> str:
+    """'<steps> steps, batch <b>' from the row's metrics.jsonl / config.json (empty when absent)."""
+    steps, batch = None, None
+    m = d / "metrics.jsonl"
+    if m.is_file():
+        lines = [json.loads(x) for x in m.read_text().splitlines() if x.strip()]
+        steps = max((int(x["step"]) for x in lines if "step" in x), default=None)
+    c = d / "config.json"
+    if c.is_file():
+        batch = json.loads(c.read_text()).get("train", {}).get("batch_size")
+    return ", ".join(s for s in (f"{steps} steps" if steps else "", f"batch {batch}" if batch else "") if s)
+
+
+def ordering(ap_all: dict[str, float]) -> list[str]:
+    """The paper's Table III claims checked on AP (all splits), one line each; rows missing from
+    ``ap_all`` (row name -> AP) are said to be missing."""
+    out = []
+    for a, b in (("msgeo", "ms"), ("ms", "base"), ("geo", "base"), ("msgeo", "base")):
+        if a in ap_all and b in ap_all:
+            d = 100 * (ap_all[a] - ap_all[b])
+            out.append(f"{dict(ROWS)[a]} {'>=' if d >= 0 else '<'} {dict(ROWS)[b]}: {d:+.2f} AP")
+        else:
+            out.append(f"{dict(ROWS)[a]} vs {dict(ROWS)[b]}: not measured ({', '.join(x for x in (a, b) if x not in ap_all)} missing)")
+    return out
+
+
+def _line(label: str, r: dict[str, Any], extra: str = "") -> str:
+    s = r["splits"]
+    cells = [f"{100 * s[k]['AP']:.2f}" for k in SPLITS] + [f"{100 * s['all'][k]:.2f}" for k in ("AP_0.8", "AP_0.4")]
+    return f"| {label} | " + " | ".join(cells) + f" | {extra} |"
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python bench/table3.py", description=__doc__.splitlines()[0])
+    ap.add_argument("--results", nargs="+", required=True, type=pathlib.Path,
+                    help="folders holding t3-<set>-<row>/ (the GPU machine's $OUT folders)")
+    ap.add_argument("--root", action="append", default=[], help="SET=ROOT: the test scenes of that set, here")
+    ap.add_argument("--ref", action="append", default=[], help="LABEL=SET:JSON, a reference row")
+    ap.add_argument("--anns", type=int, nargs="*", default=[0, 2, 4, 6], help="frame ids (the dumps' frames)")
+    args = ap.parse_args(argv)
+    roots = dict(x.split("=", 1) for x in args.root)
+    rows = _row_dirs(args.results)
+    if not rows:
+        print(f"table3: no t3-<set>-<row>/dump folders under {[str(r) for r in args.results]}", file=sys.stderr)
+        return 2
+    for set_name in sorted({s for s, _ in rows}):
+        if set_name not in roots:
+            print(f"table3: no --root {set_name}=... for the rows of set {set_name}", file=sys.stderr)
+            return 2
+        print(f"\n### {set_name} (AP x100, realsense, frames {args.anns} of every test scene)\n")
+        print("| row | " + " | ".join(SPLITS) + " | AP_0.8 | AP_0.4 | training |")
+        print("|---|" + "---:|" * 6 + "---|")
+        ap_all = {}
+        for row, label in ROWS:
+            d = rows.get((set_name, row))
+            if d is None:
+                print(f"| {label} | " + " | ".join(["-"] * 6) + " | not trained |")
+                continue
+            r = _score(d, roots[set_name], args.anns or None)
+            ap_all[row] = r["splits"]["all"]["AP"]
+            print(_line(label, r, _train_summary(d)))
+        for ref in args.ref:
+            label, _, rest = ref.partition("=")
+            ref_set, _, path = rest.partition(":")
+            if ref_set == set_name:
+                print(_line(label, json.loads(pathlib.Path(path).read_text()), "reference"))
+        print()
+        for line in ordering(ap_all):
+            print(f"- {line}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
