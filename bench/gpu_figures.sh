@@ -65,7 +65,9 @@ for s in "${steps[@]}"; do
             end=$((SECONDS + ${LIMIT:-560}))
             for row in ${ROWS:-base ms geo msgeo}; do
                 W="$JAXGRASP_CACHE/runs/t3-$S-${EPOCHS:-paper}-$row"
-                [ -f "$W/DONE" ] && { echo "$row: done"; continue; }
+                # finished: trained (DONE) and, with DETECT=1, its dump written (DUMPED)
+                finished() { [ -f "$W/DONE" ] && { [ "${DETECT:-0}" != 1 ] || [ -f "$W/DUMPED" ]; }; }
+                finished && { echo "$row: done"; continue; }
                 extra=("data.synth_variant=$S")
                 [ -n "${EPOCHS:-}" ] && extra+=("train.epochs=$EPOCHS")
                 [ "$row" = msgeo ] && extra+=("train.init_from=$JAXGRASP_CACHE/runs/t3-$S-${EPOCHS:-paper}-ms")
@@ -74,17 +76,17 @@ for s in "${steps[@]}"; do
                 # baseline / oracle: once, with the base row
                 { [ "$row" != base ] || [ "${REFS:-1}" = 0 ]; } && extra+=("eval.references=()")
                 left=$((end - SECONDS)); [ "$left" -lt 60 ] && { echo "$row: no time left"; break; }
-                timeout "$left" python -m jaxgrasp.train --config "configs/msgeograsp.py:$row-gpu" \
-                    --workdir "$W" "${extra[@]}" && touch "$W/DONE"
+                [ -f "$W/DONE" ] || { timeout "$left" python -m jaxgrasp.train --config "configs/msgeograsp.py:$row-gpu" \
+                    --workdir "$W" "${extra[@]}" && touch "$W/DONE"; }
                 mkdir -p "$OUT/t3-$S-$row"; cp "$W"/config.json "$W"/metrics.jsonl "$W"/eval.jsonl "$OUT/t3-$S-$row/" 2>/dev/null
                 if [ "${DETECT:-0}" = 1 ] && [ -f "$W/DONE" ]; then
-                    left=$((end - SECONDS))
+                    left=$((end - SECONDS))  # an incomplete dump resumes in the next call (--skip-existing)
                     timeout "$left" python -m jaxgrasp.detect --workdir "$W" --root "$JAXGRASP_CACHE/$S" \
                         --dump "$W/dump" --split all --camera realsense ${ANNS:+--anns $ANNS} --skip-existing --quiet \
-                        || rm -f "$W/DONE"  # incomplete: the next call resumes the dump (--skip-existing)
+                        && touch "$W/DUMPED"
                     cp -r "$W/dump" "$OUT/t3-$S-$row/" 2>/dev/null
                 fi
-                [ -f "$W/DONE" ] || break  # out of time: the next call resumes this row
+                finished || break  # out of time: the next call resumes this row
             done ;;
         agreement)  # issue 5: analytic vs MJX agreement on a larger sample
             timeout 500 python bench/bench_validate.py --skip-speed --objects 0,12,24,40,64,80 --grasps 256 ;;

@@ -124,9 +124,7 @@ def _check_config(cfg) -> None:
         raise ValueError(f"{where}: derived must be True or False, got {cfg.derived!r}")
     if cfg.derived and not cfg.labels:
         raise ValueError(f"{where}: derived = True needs labels = True (the derived labels are made from them)")
-    from jaxgrasp.data import derived
-
-    derived.check_derived_kinds(cfg.get("derived_kinds", derived.DERIVED_KINDS), f"{where}: derived_kinds")
+    derived_kinds(cfg, f"{where}: derived_kinds")
     if isinstance(cfg.derived_view_stride, bool) or not isinstance(cfg.derived_view_stride, int) \
             or cfg.derived_view_stride < 1:
         raise ValueError(f"{where}: derived_view_stride must be an int >= 1, got {cfg.derived_view_stride!r}")
@@ -316,12 +314,13 @@ def derived_frames(cfg) -> list[tuple[str, int]]:
     return [(c, a) for c in cfg.cameras for a in range(0, cfg.num_views, cfg.derived_view_stride)]
 
 
-def derived_kinds(cfg) -> tuple[str, ...]:
+def derived_kinds(cfg, where: str = "derived_kinds") -> tuple[str, ...]:
     """The derived label kinds ``cfg`` asks for (``derived_kinds``; all of
-    ``derived.DERIVED_KINDS`` for a config without the key)."""
+    ``derived.DERIVED_KINDS`` for a config without the key); ValueError naming
+    ``where`` for bad ones."""
     from jaxgrasp.data import derived
 
-    return derived.check_derived_kinds(cfg.get("derived_kinds", derived.DERIVED_KINDS), "derived_kinds")
+    return derived.check_derived_kinds(cfg.get("derived_kinds", derived.DERIVED_KINDS), where)
 
 
 def make_derived(root: str, scene_id: int, cfg_dict: dict) -> dict[str, Any]:
@@ -441,7 +440,6 @@ def make_scene(root: str, plan: ScenePlan, cfg_dict: dict) -> dict[str, Any]:
             "noise_s": t_noise, "write_s": t_write, "wall_s": time.perf_counter() - t0}
 
 
-_ALL_DERIVED = ("graspness", "economic", "hggd")  # jaxgrasp.data.derived.DERIVED_KINDS (checked in a test)
 _NOT_IN_MANIFEST = ("workers", "label_devices", "label_threads_per_device")
 """Config fields that choose where the work runs, not what is written: a root made with other
 values of them is the same dataset (and resumes)."""
@@ -528,15 +526,16 @@ def _cfg_dict(cfg) -> dict:
 
 def run(cfg, out: str | os.PathLike, *, overwrite: bool = False, quiet: bool = False) -> dict[str, Any]:
     """Generate (or resume) the dataset of ``cfg`` under ``out``; returns the summary."""
-    from jaxgrasp.data import layout
+    from jaxgrasp.data import derived, layout
 
     _check_config(cfg)
     t0 = time.perf_counter()
-    # the manifest is what the data depends on: not the number of worker processes
+    # the manifest is what the data depends on: not the number of worker processes. Keys at the value
+    # roots made before them had (no thickness floor, every derived kind) are left out, so those roots resume
     manifest = {"generator": "jaxgrasp.synth",
                 "config": {k: v for k, v in _cfg_dict(cfg).items() if k not in _NOT_IN_MANIFEST
-                           and not (k == "min_object_thickness" and not v)  # 0: as roots made before the key
-                           and not (k == "derived_kinds" and tuple(v) == _ALL_DERIVED)}}  # all: the same
+                           and not (k == "min_object_thickness" and not v)
+                           and not (k == "derived_kinds" and derived_kinds(cfg) == derived.DERIVED_KINDS)}}
     root = layout.prepare_root(out, manifest, overwrite=overwrite)
     plans = plan_scenes(cfg)
     used = sorted({i for p in plans for i in p.object_ids})
@@ -646,8 +645,6 @@ def run(cfg, out: str | os.PathLike, *, overwrite: bool = False, quiet: bool = F
     if cfg.labels:
         stats["complete"] = stats["complete"] and labels_complete(root, [p.scene_id for p in plans], model_ids)
     if cfg.derived:
-        from jaxgrasp.data import derived
-
         stats["complete"] = stats["complete"] and all(
             derived.frame_derived_complete(root, p.scene_id, c, a, derived_kinds(cfg))
             for p in plans for c, a in derived_frames(cfg))

@@ -172,7 +172,6 @@ def test_other_config_in_same_root_refused(clean_root, capsys):
 
 
 def test_derived_kinds_config():
-    assert synth._ALL_DERIVED == derived.DERIVED_KINDS
     assert synth.derived_kinds(_cfg("tiny")) == derived.DERIVED_KINDS
     # the GPU training set makes what EconomicGrasp / MSGeoGrasp read, not HGGD's 2-D labels
     assert synth.derived_kinds(config_lib.load_config(f"{CONFIG}:medium")) == ("graspness", "economic")
