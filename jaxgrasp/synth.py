@@ -524,19 +524,25 @@ def _cfg_dict(cfg) -> dict:
     return json.loads(json.dumps(cfg.to_dict(), default=list))
 
 
+def manifest(cfg) -> dict[str, Any]:
+    """The root's manifest: what the data depends on, not where the work runs (``_NOT_IN_MANIFEST``).
+    Keys at the value roots made before them had (no thickness floor; every derived kind, in any
+    order) are left out, so those roots resume."""
+    from jaxgrasp.data import derived
+
+    return {"generator": "jaxgrasp.synth",
+            "config": {k: v for k, v in _cfg_dict(cfg).items() if k not in _NOT_IN_MANIFEST
+                       and not (k == "min_object_thickness" and not v)
+                       and not (k == "derived_kinds" and set(derived_kinds(cfg)) == set(derived.DERIVED_KINDS))}}
+
+
 def run(cfg, out: str | os.PathLike, *, overwrite: bool = False, quiet: bool = False) -> dict[str, Any]:
     """Generate (or resume) the dataset of ``cfg`` under ``out``; returns the summary."""
     from jaxgrasp.data import derived, layout
 
     _check_config(cfg)
     t0 = time.perf_counter()
-    # the manifest is what the data depends on: not the number of worker processes. Keys at the value
-    # roots made before them had (no thickness floor, every derived kind) are left out, so those roots resume
-    manifest = {"generator": "jaxgrasp.synth",
-                "config": {k: v for k, v in _cfg_dict(cfg).items() if k not in _NOT_IN_MANIFEST
-                           and not (k == "min_object_thickness" and not v)
-                           and not (k == "derived_kinds" and derived_kinds(cfg) == derived.DERIVED_KINDS)}}
-    root = layout.prepare_root(out, manifest, overwrite=overwrite)
+    root = layout.prepare_root(out, manifest(cfg), overwrite=overwrite)
     plans = plan_scenes(cfg)
     used = sorted({i for p in plans for i in p.object_ids})
     from jaxgrasp.data import objects

@@ -173,6 +173,12 @@ def test_other_config_in_same_root_refused(clean_root, capsys):
 
 def test_derived_kinds_config():
     assert synth.derived_kinds(_cfg("tiny")) == derived.DERIVED_KINDS
+    # every kind, in any order, is the dataset of roots made before the key: not in the manifest
+    for kinds in (derived.DERIVED_KINDS, ("hggd", "graspness", "economic")):
+        cfg = config_lib.apply_overrides(_cfg("tiny"), [f"derived_kinds={kinds}"])
+        assert "derived_kinds" not in synth.manifest(cfg)["config"]
+    assert synth.manifest(config_lib.load_config(f"{CONFIG}:medium"))["config"]["derived_kinds"] in (
+        ("graspness", "economic"), ["graspness", "economic"])
     # the GPU training set makes what EconomicGrasp / MSGeoGrasp read, not HGGD's 2-D labels
     assert synth.derived_kinds(config_lib.load_config(f"{CONFIG}:medium")) == ("graspness", "economic")
     for bad in ("()", "('graspness', 'graspness')", "('normals',)"):
