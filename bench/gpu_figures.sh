@@ -60,7 +60,8 @@ for s in "${steps[@]}"; do
             # ROWS: a subset in order (a bare machine a session: "ms msgeo" in one, "base geo" in another);
             # EVAL_STRIDE: every n-th test frame (eval.ann_stride); REFS=0: no baseline / oracle on the base row.
             # DETECT=1: no scoring on the GPU machine (eval.enabled=False); `jaxgrasp.detect` writes the test
-            # frames' dump (ANNS: frame ids, default all) to $OUT/t3-<set>-<row>/dump, scored elsewhere.
+            # frames' dump (ANNS: frame ids, default all) to $OUT/t3-<set>-<row>/dump.tgz, scored elsewhere
+            # (bench/table3.py).
             S="${SET:-medium}"
             end=$((SECONDS + ${LIMIT:-560}))
             for row in ${ROWS:-base ms geo msgeo}; do
@@ -84,7 +85,8 @@ for s in "${steps[@]}"; do
                     timeout "$left" python -m jaxgrasp.detect --workdir "$W" --root "$JAXGRASP_CACHE/$S" \
                         --dump "$W/dump" --split all --camera realsense ${ANNS:+--anns $ANNS} --skip-existing --quiet \
                         && touch "$W/DUMPED"
-                    cp -r "$W/dump" "$OUT/t3-$S-$row/" 2>/dev/null
+                    # as a tar: the run tool does not return folders as deep as dump/scene_*/realsense/
+                    [ -d "$W/dump" ] && tar czf "$OUT/t3-$S-$row/dump.tgz" -C "$W" dump
                 fi
                 finished || break  # out of time: the next call resumes this row
             done ;;

@@ -1,7 +1,9 @@
 """Issue 9's Table III from the GPU machine's detection dumps: score, tabulate, check the paper's ordering.
 
 ``bash bench/gpu_figures.sh table3`` with ``DETECT=1 ANNS="0 2 4 6"`` brings back, for each trained row,
-``<results>/t3-<set>-<row>/`` with ``dump/`` (the test frames' grasps), ``config.json`` and ``metrics.jsonl``.
+``<results>/t3-<set>-<row>/`` with ``dump.tgz`` (the test frames' grasps; the run tool returns no folders that
+deep, so the dump travels as a tar, unpacked here into ``dump/``), ``config.json`` and ``metrics.jsonl``. Copy the
+returned folder somewhere writable first (the unpacked dump and ``ap.json`` are written beside them).
 This script scores each dump on a root holding the same test scenes (made on this machine: ``python -m
 jaxgrasp.synth --config configs/synth.py:<set> --out R --overwrite scenes.train=0 labels=False derived=False``),
 caches the result as ``t3-<set>-<row>/ap.json``, and prints one table a set::
@@ -21,6 +23,7 @@ import argparse
 import json
 import pathlib
 import sys
+import tarfile
 from typing import Any, Sequence
 
 ROWS = (("base", "base (EconomicGrasp)"), ("ms", "+MS"), ("geo", "+Geo"), ("msgeo", "+MS+Geo (MSGeoGrasp)"))
@@ -34,6 +37,9 @@ def _row_dirs(results: Sequence[pathlib.Path]) -> dict[tuple[str, str], pathlib.
     for res in results:
         for d in sorted(pathlib.Path(res).glob("t3-*")):
             set_name, _, row = d.name[3:].rpartition("-")
+            if row in names and not (d / "dump").is_dir() and (d / "dump.tgz").is_file():
+                with tarfile.open(d / "dump.tgz") as tar:
+                    tar.extractall(d, filter="data")
             if row in names and (d / "dump").is_dir():
                 out[(set_name, row)] = d
     return out
@@ -96,7 +102,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     roots = dict(x.split("=", 1) for x in args.root)
     rows = _row_dirs(args.results)
     if not rows:
-        print(f"table3: no t3-<set>-<row>/dump folders under {[str(r) for r in args.results]}", file=sys.stderr)
+        print(f"table3: no t3-<set>-<row>/dump folders (or dump.tgz) under {[str(r) for r in args.results]}", file=sys.stderr)
         return 2
     for set_name in sorted({s for s, _ in rows}):
         if set_name not in roots:
