@@ -57,7 +57,8 @@ for s in "${steps[@]}"; do
         table3)  # issue 9: the four Table III rows on ${SET:-medium} (medium_clean: clean depth), same budget;
             # msgeo = stage 2 fine-tuned from the ms run (stage 1). EPOCHS overrides the rows' epochs
             # (a smaller equal budget). Resumes; a finished row (DONE) is skipped. Rerun until all are DONE.
-            # ROWS: a subset in order (a bare machine a session: "ms msgeo" in one, "base geo" in another);
+            # ROWS: a subset in order (a row takes ~330 s on an H100 after the ~362 s set: ROWS="ms msgeo geo" fits one
+            # session after the set; msgeo needs ms of the same machine);
             # EVAL_STRIDE: every n-th test frame (eval.ann_stride); REFS=0: no baseline / oracle on the base row.
             # DETECT=1: no scoring on the GPU machine (eval.enabled=False); `jaxgrasp.detect` writes the test
             # frames' dump (ANNS: frame ids, default all) to $OUT/t3-<set>-<row>/dump.tgz, scored elsewhere
