@@ -4,6 +4,7 @@
 # limit so a slow one cannot take the others' time. Output: bench/gpu_figures_<date>/<step>.txt.
 # The machine lacks some packages: `bash bench/gpu_wheels.sh` here first, carry .whl, install it there (its header).
 #   bash bench/gpu_figures.sh [step ...]     # steps: fps eval train msgeo agreement (default), medium econ refs table3
+#                                            #        rescore
 # (medium / econ / refs: the issue 8 training run and its baseline / oracle; table3: issue 9's ablation; several calls of at most $LIMIT s each;
 #  each resumes)
 set -uo pipefail
@@ -69,13 +70,18 @@ for s in "${steps[@]}"; do
             # and never start from an unfinished ms (train.init_from takes its latest checkpoint).
             # A row takes ~240-330 s on an H100 after the ~310-360 s set (session 14: ms, geo, msgeo in ~1,030 s).
             # EVAL_STRIDE: every n-th test frame (eval.ann_stride); REFS=0: no baseline / oracle on the base row.
-            # DETECT=1: no scoring on the GPU machine (eval.enabled=False); `jaxgrasp.detect` writes the test
-            # frames' dump (ANNS: frame ids, default all), scored elsewhere (bench/table3.py).
+            # DETECT=1: no scoring inside the trainer (eval.enabled=False); `jaxgrasp.detect` writes the test
+            # frames' dump (ANNS: frame ids, default all), then `jaxgrasp.evaluate` scores it here, on the test
+            # scenes it was detected on, into t3-<set>-<row>/ap_gpu.json (SCORE=0: not; bench/table3.py then
+            # scores the dump on scenes regenerated where it runs, which session 15 found to differ in their
+            # poses' bits: bench/scene_fingerprint.py).
+            # The training's and detection's time limits end MARGIN s (default 30) before LIMIT: the trainer's
+            # SIGTERM checkpoint and the final tar fit in (session 15 lost a call's results when they did not).
             # Comes back as ONE file, $OUT/t3-<set>.tgz (the run tool returns at most 8 files a call, and no
             # folders as deep as dump/scene_*/realsense/): t3-<set>-<row>/ with config.json, metrics.jsonl,
             # eval.jsonl, log.txt and dump.tgz; `python bench/table3.py --results DIR` unpacks it.
             S="${SET:-medium}"
-            end=$((SECONDS + ${LIMIT:-560}))
+            end=$((SECONDS + ${LIMIT:-560} - ${MARGIN:-30}))
             STAGE="$JAXGRASP_CACHE/t3out/$S"  # what comes back, tarred at the end
             # A row "<row>+<n>" (e.g. base+1) trains that row again with seed=n: the seed-to-seed spread.
             t3_row() {  # one row: train (resumable), detect; what comes back in $STAGE/t3-$S-$row/
@@ -83,8 +89,10 @@ for s in "${steps[@]}"; do
                 local cfg=${1%%+*} seed=""; [ "$cfg" != "$1" ] && seed=${1#*+}
                 local MS="$JAXGRASP_CACHE/runs/t3-$S-${EPOCHS:-paper}-ms"
                 local R="$STAGE/t3-$S-$row"
-                # finished: trained (DONE) and, with DETECT=1, its dump written (DUMPED)
-                if [ -f "$W/DONE" ] && { [ "${DETECT:-0}" != 1 ] || [ -f "$W/DUMPED" ]; }; then echo "$row: done"; return 0; fi
+                # finished: trained (DONE) and, with DETECT=1, its dump written (DUMPED) and scored (SCORED)
+                t3_finished() { [ -f "$W/DONE" ] && { [ "${DETECT:-0}" != 1 ] || { [ -f "$W/DUMPED" ] \
+                    && { [ "${SCORE:-1}" = 0 ] || [ -f "$W/SCORED" ]; }; }; }; }
+                if t3_finished; then echo "$row: done"; return 0; fi
                 if [ "$cfg" = msgeo ] || [ "$cfg" = msft ]; then
                     while [ ! -f "$MS/DONE" ] && [ $((end - SECONDS)) -ge 90 ]; do sleep 10; done
                     [ -f "$MS/DONE" ] || { echo "$row: ms not finished"; return 1; }
@@ -99,17 +107,27 @@ for s in "${steps[@]}"; do
                 { [ "$row" != base ] || [ "${REFS:-1}" = 0 ]; } && extra+=("eval.references=()")  # (base+n: none)
                 left=$((end - SECONDS)); [ "$left" -lt 60 ] && { echo "$row: no time left"; return 1; }
                 # SIGTERM from timeout: the trainer checkpoints the step it is on and exits 143; the next call resumes
-                [ -f "$W/DONE" ] || { timeout "$left" python -m jaxgrasp.train --config "configs/msgeograsp.py:$cfg-gpu" \
-                    --workdir "$W" "${extra[@]}" && touch "$W/DONE"; }
+                [ -f "$W/DONE" ] || { timeout -k 20 "$left" python -m jaxgrasp.train \
+                    --config "configs/msgeograsp.py:$cfg-gpu" --workdir "$W" "${extra[@]}" && touch "$W/DONE"; }
                 cp "$W"/config.json "$W"/metrics.jsonl "$W"/eval.jsonl "$R/" 2>/dev/null
                 if [ "${DETECT:-0}" = 1 ] && [ -f "$W/DONE" ]; then
                     left=$((end - SECONDS))  # an incomplete dump resumes in the next call (--skip-existing)
-                    timeout "$left" python -m jaxgrasp.detect --workdir "$W" --root "$JAXGRASP_CACHE/$S" \
-                        --dump "$W/dump" --split all --camera realsense ${ANNS:+--anns $ANNS} --skip-existing --quiet \
-                        && touch "$W/DUMPED"
-                    [ -d "$W/dump" ] && tar czf "$R/dump.tgz" -C "$W" dump
+                    # (timeout 0 would mean no limit: a spent budget skips the step)
+                    [ -f "$W/DUMPED" ] || { [ "$left" -ge 20 ] && timeout -k 10 "$left" python -m jaxgrasp.detect \
+                        --workdir "$W" --root "$JAXGRASP_CACHE/$S" --dump "$W/dump" --split all --camera realsense \
+                        ${ANNS:+--anns $ANNS} --skip-existing --quiet && touch "$W/DUMPED"; }
+                    # tarred again until the dump is whole (TARRED), then left as it is: ap_gpu.json is newer
+                    if [ -d "$W/dump" ] && [ ! -f "$W/TARRED" ]; then
+                        tar czf "$R/dump.tgz" -C "$W" dump && [ -f "$W/DUMPED" ] && touch "$W/TARRED"
+                    fi
+                    left=$((end - SECONDS))  # scored after the dump.tgz it scores (bench/table3.py checks the order)
+                    if [ "${SCORE:-1}" != 0 ] && [ -f "$W/DUMPED" ] && [ ! -f "$W/SCORED" ] && [ "$left" -ge 20 ]; then
+                        timeout -k 10 "$left" python -m jaxgrasp.evaluate --root "$JAXGRASP_CACHE/$S" --dump "$W/dump" \
+                            --split all --camera realsense ${ANNS:+--anns $ANNS} --quiet --out "$R/ap_gpu.json" \
+                            && touch "$W/SCORED"
+                    fi
                 fi
-                [ -f "$W/DONE" ] && { [ "${DETECT:-0}" != 1 ] || [ -f "$W/DUMPED" ]; }  # else: out of time, resumes
+                t3_finished  # else: out of time, resumes
             }
             t3_lane() { local row; for row in $1; do mkdir -p "$STAGE/t3-$S-$row"
                 t3_row "$row" >> "$STAGE/t3-$S-$row/log.txt" 2>&1 || break; done; }
@@ -120,6 +138,46 @@ for s in "${steps[@]}"; do
             wait
             for f in "$STAGE"/t3-"$S"-*/log.txt; do [ -f "$f" ] && { echo "== $f"; tail -n 6 "$f"; }; done
             tar czf "$OUT/t3-$S.tgz" -C "$STAGE" $(cd "$STAGE" && ls -d t3-"$S"-*/ 2>/dev/null) ;;
+        rescore)  # issue 9: score dumps brought from elsewhere on this machine's own test scenes of their set.
+            # RESCORE=DIR (carried; default .t3carry): DIR/t3-<set>.tgz, as `table3` returns them (t3-<set>-<row>/
+            # dump.tgz). The scenes: the set's root in the cache if complete, else its test scenes alone
+            # (scenes.train=0 labels=False derived=False, WORKERS processes). Per row t3-<set>-<row>/ap_gpu.json, the
+            # antipodal baseline on the same frames (ref-antipodal-<set>.json) and the scenes' fingerprint
+            # (fingerprint-<set>.json), back as ONE $OUT/t3-rescore.tgz; `python bench/table3.py --results DIR`
+            # with the rows' folders and this tar in DIR uses them. ANNS: the dumps' frames.
+            end=$((SECONDS + ${LIMIT:-560} - ${MARGIN:-20}))
+            RS="$JAXGRASP_CACHE/rescore"; mkdir -p "$RS/out"
+            for tgz in "${RESCORE:-.t3carry}"/t3-*.tgz; do
+                [ -f "$tgz" ] || { echo "rescore: no t3-<set>.tgz in ${RESCORE:-.t3carry}"; break; }
+                S=$(basename "$tgz" .tgz); S=${S#t3-}; R="$JAXGRASP_CACHE/$S"
+                complete() { grep -qs '"complete": true' "$1/synth_summary.json"; }  # the synth's own verdict
+                if ! complete "$R"; then
+                    R="$JAXGRASP_CACHE/${S}_test"; left=$((end - SECONDS))
+                    complete "$R" || { [ "$left" -ge 30 ] && timeout -k 10 "$left" python -m jaxgrasp.synth \
+                        --config "configs/synth.py:$S" --out "$R" --workers "${WORKERS:-$(nproc)}" --quiet \
+                        scenes.train=0 labels=False derived=False; }
+                    complete "$R" || { echo "$S: test scenes not complete"; continue; }
+                fi
+                [ -f "$RS/out/fingerprint-$S.json" ] \
+                    || python bench/scene_fingerprint.py "$R" --out "$RS/out/fingerprint-$S.json"
+                mkdir -p "$RS/in-$S" && tar xzf "$tgz" -C "$RS/in-$S"
+                for d in "$RS/in-$S"/t3-"$S"-*/; do
+                    row=$(basename "$d"); o="$RS/out/$row"; left=$((end - SECONDS))
+                    [ -f "$d/dump.tgz" ] && [ ! -f "$o/ap_gpu.json" ] && [ "$left" -ge 20 ] || continue
+                    mkdir -p "$o" && rm -rf "$d/dump" && tar xzf "$d/dump.tgz" -C "$d" \
+                        && timeout -k 10 "$left" python -m jaxgrasp.evaluate --root "$R" --dump "$d/dump" --split all \
+                            --camera realsense ${ANNS:+--anns $ANNS} --quiet --out "$o/ap_gpu.json.part" \
+                        && mv "$o/ap_gpu.json.part" "$o/ap_gpu.json" && echo "$row: scored"
+                done
+                left=$((end - SECONDS)); A="$RS/antipodal-$S"
+                [ -f "$RS/out/ref-antipodal-$S.json" ] || { [ "$left" -ge 30 ] && timeout -k 10 "$left" \
+                    python -m jaxgrasp.baseline --root "$R" --dump "$A" --method antipodal --split all \
+                        --camera realsense ${ANNS:+--anns $ANNS} --quiet \
+                    && timeout -k 10 $((end - SECONDS > 1 ? end - SECONDS : 1)) python -m jaxgrasp.evaluate \
+                        --root "$R" --dump "$A" --split all --camera realsense ${ANNS:+--anns $ANNS} --quiet \
+                        --out "$RS/out/ref-antipodal-$S.json"; }
+            done
+            tar czf "$OUT/t3-rescore.tgz" -C "$RS/out" . ;;
         agreement)  # issue 5: analytic vs MJX agreement on a larger sample
             timeout 500 python bench/bench_validate.py --skip-speed --objects 0,12,24,40,64,80 --grasps 256 ;;
         *) echo "unknown step $s"; continue ;;

@@ -22,6 +22,15 @@ under each table are the paper's ordering on AP (all splits): +MS+Geo >= +MS >= 
 saw it hurt on noisy depth), and with the control, Geo's gain at equal total training (+MS+Geo vs msft).
 A folder ``t3-<set>-<row>+<seed>`` (``gpu_figures.sh`` row ``base+1``: the same row, ``seed=1``) adds a row for that
 seed and its AP difference to the row's own run: the seed-to-seed spread the orderings should be read against.
+
+Where scored: a row's ``ap_gpu.json`` (``gpu_figures.sh table3`` scores each dump on the GPU machine, on the
+test scenes it was detected on; ``gpu_figures.sh rescore`` does so for dumps brought back there, in
+``t3-rescore.tgz``) is its score, if it is newer than the row's ``dump.tgz`` (an older one scored another dump and
+is dropped). Only rows without one are scored here on ``--root``, which must then be given. With both, a root
+given for the set also scores the GPU-scored rows here and prints the difference: session 15 found scenes
+regenerated here to differ from the GPU machine's in their poses' low bits (``bench/scene_fingerprint.py``), and
+this says what that does to AP. A ``--ref`` JSON of ``ref-antipodal-<set>.json`` (from ``rescore``) is the
+baseline on the GPU machine's scenes.
 """
 
 from __future__ import annotations
@@ -52,7 +61,9 @@ def _row_dirs(results: Sequence[pathlib.Path]) -> dict[tuple[str, str], pathlib.
             name, plus, seed = row.partition("+")  # "<row>+<seed>": another seed of that row
             if name not in names or (plus and not seed.isdigit()):
                 continue
-            tgz = d / "dump.tgz"
+            tgz, gpu = d / "dump.tgz", d / "ap_gpu.json"
+            if tgz.is_file() and gpu.is_file() and gpu.stat().st_mtime_ns < tgz.stat().st_mtime_ns:
+                gpu.unlink()  # scored before this dump was made: another dump's score
             if tgz.is_file():  # unpacked once per tar: a newer dump.tgz replaces the dump and its cached score
                 sig = f"{tgz.stat().st_size}:{tgz.stat().st_mtime_ns}"
                 mark = d / "dump" / ".from_dump_tgz"
@@ -65,6 +76,19 @@ def _row_dirs(results: Sequence[pathlib.Path]) -> dict[tuple[str, str], pathlib.
             if (d / "dump").is_dir():
                 out[(set_name, row)] = d
     return out
+
+
+def _gpu_score(d: pathlib.Path) -> dict[str, Any] | None:
+    """The row's ``ap_gpu.json`` (scored on the GPU machine's scenes), or None."""
+    f = d / "ap_gpu.json"
+    if not f.is_file():
+        return None
+    try:
+        r = json.loads(f.read_text())
+        r["splits"]["all"]["AP"]
+    except (ValueError, KeyError, TypeError) as e:
+        raise ValueError(f"{f}: not a jaxgrasp.evaluate result (expected splits.all.AP): {e}") from e
+    return r
 
 
 def _score(d: pathlib.Path, root: str, anns: Sequence[int] | None) -> dict[str, Any]:
@@ -129,27 +153,35 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"table3: no t3-<set>-<row>/dump folders (or dump.tgz) under {[str(r) for r in args.results]}", file=sys.stderr)
         return 2
     for set_name in sorted({s for s, _ in rows}):
-        if set_name not in roots:
-            print(f"table3: no --root {set_name}=... for the rows of set {set_name}", file=sys.stderr)
+        mine = {row: d for (s_, row), d in rows.items() if s_ == set_name}
+        gpu = {row: _gpu_score(d) for row, d in mine.items()}
+        if set_name not in roots and any(g is None for g in gpu.values()):
+            print(f"table3: no --root {set_name}=... for the rows of set {set_name} without ap_gpu.json "
+                  f"({', '.join(r for r, g in sorted(gpu.items()) if g is None)})", file=sys.stderr)
             return 2
+        anns = args.anns or None
+
+        def score(row: str) -> dict[str, Any]:
+            return gpu[row] if gpu[row] is not None else _score(mine[row], roots[set_name], anns)
+
         print(f"\n### {set_name} (AP x100, realsense, frames {args.anns} of every test scene)\n")
         print("| row | " + " | ".join(SPLITS) + " | AP_0.8 | AP_0.4 | training |")
         print("|---|" + "---:|" * 6 + "---|")
         ap_all = {}
         for row, label in ROWS:
-            d = rows.get((set_name, row))
+            d = mine.get(row)
             if d is None:
                 print(f"| {label} | " + " | ".join(["-"] * 6) + " | not trained |")
                 continue
-            r = _score(d, roots[set_name], args.anns or None)
+            r = score(row)
             ap_all[row] = r["splits"]["all"]["AP"]
             print(_line(label, r, _train_summary(d)))
         spreads = []
-        for (s_, row), d in sorted(rows.items()):  # other seeds of a row: "<row>+<seed>"
+        for row, d in sorted(mine.items()):  # other seeds of a row: "<row>+<seed>"
             name, _, seed = row.partition("+")
-            if s_ != set_name or not seed:
+            if not seed:
                 continue
-            r = _score(d, roots[set_name], args.anns or None)
+            r = score(row)
             print(_line(f"{dict(ROWS)[name]}, seed {seed}", r, _train_summary(d)))
             if name in ap_all:
                 spreads.append(f"{dict(ROWS)[name]}: seed {seed} - seed 0 = "
@@ -162,6 +194,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         print()
         for line in ordering(ap_all) + spreads:
             print(f"- {line}")
+        on_gpu = sorted(r for r, g in gpu.items() if g is not None)
+        here = sorted(r for r, g in gpu.items() if g is None)
+        print(f"- scored on the GPU machine's scenes (ap_gpu.json): {', '.join(on_gpu) or 'none'}; "
+              f"here on {roots.get(set_name, '-')}: {', '.join(here) or 'none'}")
+        if on_gpu and set_name in roots:  # the same dumps on the scenes regenerated here
+            for row in on_gpu:
+                h = _score(mine[row], roots[set_name], anns)
+                d = {k: 100 * (gpu[row]["splits"][k]["AP"] - h["splits"][k]["AP"]) for k in SPLITS}
+                print(f"- {row} scored here on {roots[set_name]}: all {100 * h['splits']['all']['AP']:.2f} "
+                      f"(GPU scenes - here: " + ", ".join(f"{k} {v:+.2f}" for k, v in d.items()) + ")")
     return 0
 
 

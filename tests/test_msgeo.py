@@ -318,3 +318,86 @@ def test_scene_fingerprint_sees_poses_not_mat_header_times(tmp_path):
     assert fp.compare(a, {"scenes": {}, "models": a["models"], "missing": [100]}) == ["scene 100: only in A"]
     with pytest.raises(FileNotFoundError, match="no scenes/ folder"):
         fp.root_fingerprint(tmp_path / "b" / "models", [100])
+
+
+def test_scene_fingerprint_distances_say_how_far_two_sets_are(tmp_path):
+    """bench/scene_fingerprint.py's numbers: an object moved by 2 mm and turned by 3 deg about z, a camera moved
+    by 0.5 mm and a mesh grown by 1 mm along x come out as those sizes; identical sets as zeros."""
+    import scipy.io as sio
+    import trimesh
+
+    fp = _bench("scene_fingerprint")
+
+    def make(root, dx=0.0, deg=0.0, cam_dx=0.0, grow=0.0):
+        cam = root / "scenes" / "scene_0100" / "realsense"
+        (cam / "meta").mkdir(parents=True)
+        (root / "scenes" / "scene_0100" / "object_id_list.txt").write_text("3\n7\n")
+        cp = np.eye(4)[None].repeat(3, 0)
+        cp[2, 0, 3] += cam_dx
+        np.save(cam / "camera_poses.npy", cp)
+        poses = np.zeros((3, 4, 2), np.float32)
+        poses[:, :3, 0] = poses[:, :3, 1] = np.eye(3)
+        poses[:, 3, 0] = (0.1, 0.0, 0.6)
+        poses[:, 3, 1] = (0.0, 0.1, 0.6)
+        c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+        poses[:, :3, 1] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
+        poses[0, 3, 0] += dx
+        sio.savemat(cam / "meta" / "0000.mat", {"poses": poses, "cls_indexes": np.array([[4, 8]])})
+        for o, ext in ((3, 0.05), (7, 0.04)):
+            (root / "models" / f"{o:03d}").mkdir(parents=True)
+            size = (ext + (grow if o == 7 else 0.0), ext, ext)
+            trimesh.creation.box(extents=size).export(root / "models" / f"{o:03d}" / "nontextured.ply")
+
+    make(tmp_path / "a")
+    make(tmp_path / "b", dx=0.002, deg=3.0, cam_dx=0.0005, grow=0.001)
+    a = fp.root_fingerprint(tmp_path / "a", [100])
+    b = fp.root_fingerprint(tmp_path / "b", [100])
+    assert a["model_stats"]["3"]["n"] == 8 and a["model_stats"]["7"]["hi"][0] == pytest.approx(0.02)
+    d = fp.distances(a, b)
+    t_mm, r_deg = d["objects"]["100"]
+    assert t_mm == pytest.approx(2.0, abs=1e-3) and r_deg == pytest.approx(3.0, abs=1e-3)
+    assert d["cameras"]["100"] == pytest.approx(0.5, abs=1e-6)
+    assert set(d["models"]) == {"7"} and d["models"]["7"][:2] == (8, 8)
+    assert d["models"]["7"][2] == pytest.approx(0.5, abs=1e-5)  # 0.5 mm at each end (float32 PLY)
+    z = fp.distances(a, fp.root_fingerprint(tmp_path / "a", [100]))
+    assert z["objects"]["100"] == (0.0, 0.0) and z["models"] == {} and z["cameras"]["100"] == 0.0
+    assert fp.compare(a, b) == ["scene 100: poses differ", "models differ"]
+
+
+def test_table3_prefers_the_gpu_machines_scores(tmp_path, capsys):
+    """bench/table3.py: a row's ap_gpu.json newer than its dump.tgz is its score (no --root needed); one older
+    than the dump.tgz scored another dump and is dropped, and then the row needs a --root."""
+    import json
+    import os
+    import tarfile
+
+    t3 = _bench("table3")
+
+    def result(ap):
+        splits = {k: {"AP": ap, "AP_0.8": ap + 0.1, "AP_0.4": ap - 0.1} for k in ("seen", "similar", "novel", "all")}
+        return {"splits": splits, "scenes": {}}
+
+    res = tmp_path / "res"
+    for row, ap, stale in (("base", 0.51, False), ("ms", 0.56, True)):
+        d = res / f"t3-medium-{row}"
+        (d / "dump").mkdir(parents=True)
+        with tarfile.open(d / "dump.tgz", "w:gz") as tar:
+            tar.add(d / "dump", arcname="dump")
+        (d / "ap_gpu.json").write_text(json.dumps(result(ap)))
+        t_dump, t_ap = (2 * 10**18, 10**18) if stale else (10**18, 2 * 10**18)
+        os.utime(d / "dump.tgz", ns=(t_dump, t_dump))
+        os.utime(d / "ap_gpu.json", ns=(t_ap, t_ap))
+    assert t3.main(["--results", str(res)]) == 2  # ms has no valid GPU score and no root is given
+    assert "without ap_gpu.json (ms)" in capsys.readouterr().err
+    assert not (res / "t3-medium-ms" / "ap_gpu.json").exists()
+    import shutil
+
+    shutil.rmtree(res / "t3-medium-ms")
+    assert t3.main(["--results", str(res)]) == 0
+    out = capsys.readouterr().out
+    assert "| base (EconomicGrasp) | 51.00 | 51.00 | 51.00 | 51.00 | 61.00 | 41.00 |" in out
+    assert "scored on the GPU machine's scenes (ap_gpu.json): base; here on -: none" in out
+    with pytest.raises(ValueError, match="expected splits.all.AP"):
+        (res / "t3-medium-base" / "ap_gpu.json").write_text("{}")
+        os.utime(res / "t3-medium-base" / "ap_gpu.json", ns=(3 * 10**18, 3 * 10**18))
+        t3.main(["--results", str(res)])
