@@ -132,6 +132,9 @@ for s in "${steps[@]}"; do
             t3_lane() { local row; for row in $1; do mkdir -p "$STAGE/t3-$S-$row"
                 t3_row "$row" >> "$STAGE/t3-$S-$row/log.txt" 2>&1 || break; done; }
             mkdir -p "$STAGE"
+            # never train on a set still being made (a `medium` step cut short by its LIMIT resumes first)
+            grep -qs '"complete": true' "$JAXGRASP_CACHE/$S/synth_summary.json" \
+                || { echo "table3: $JAXGRASP_CACHE/$S is not a complete set: run the medium step (SET=$S) first"; continue; }
             lanes="${LANES:-${ROWS:-base ms geo msgeo}}"
             IFS='|' read -ra lane_list <<< "$lanes"
             for lane in "${lane_list[@]}"; do t3_lane "$lane" & done
