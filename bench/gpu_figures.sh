@@ -14,6 +14,7 @@ export JAXGRASP_CACHE="${JAXGRASP_CACHE:-/tmp/jaxgrasp_cache}"
 OUT="${OUT:-bench/gpu_figures_$(date +%F)}"
 mkdir -p "$OUT"
 ROOT="$JAXGRASP_CACHE/tiny"
+complete() { grep -qs '"complete": true' "$1/synth_summary.json"; }  # a set root the synth calls complete
 steps=("$@")
 [ ${#steps[@]} -eq 0 ] && steps=(fps eval train msgeo agreement)
 if [[ " ${steps[*]} " =~ \ (eval|train|msgeo)\  ]] && [ ! -f "$ROOT/synth_summary.json" ]; then
@@ -133,7 +134,7 @@ for s in "${steps[@]}"; do
                 t3_row "$row" >> "$STAGE/t3-$S-$row/log.txt" 2>&1 || break; done; }
             mkdir -p "$STAGE"
             # never train on a set still being made (a `medium` step cut short by its LIMIT resumes first)
-            grep -qs '"complete": true' "$JAXGRASP_CACHE/$S/synth_summary.json" \
+            complete "$JAXGRASP_CACHE/$S" \
                 || { echo "table3: $JAXGRASP_CACHE/$S is not a complete set: run the medium step (SET=$S) first"; continue; }
             lanes="${LANES:-${ROWS:-base ms geo msgeo}}"
             IFS='|' read -ra lane_list <<< "$lanes"
@@ -153,7 +154,6 @@ for s in "${steps[@]}"; do
             for tgz in "${RESCORE:-.t3carry}"/t3-*.tgz; do
                 [ -f "$tgz" ] || { echo "rescore: no t3-<set>.tgz in ${RESCORE:-.t3carry}"; break; }
                 S=$(basename "$tgz" .tgz); S=${S#t3-}; R="$JAXGRASP_CACHE/$S"
-                complete() { grep -qs '"complete": true' "$1/synth_summary.json"; }  # the synth's own verdict
                 if ! complete "$R"; then
                     R="$JAXGRASP_CACHE/${S}_test"; left=$((end - SECONDS))
                     complete "$R" || { [ "$left" -ge 30 ] && timeout -k 10 "$left" python -m jaxgrasp.synth \
