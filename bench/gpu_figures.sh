@@ -149,10 +149,18 @@ for s in "${steps[@]}"; do
             # antipodal baseline on the same frames (ref-antipodal-<set>.json) and the scenes' fingerprint
             # (fingerprint-<set>.json), back as ONE $OUT/t3-rescore.tgz; `python bench/table3.py --results DIR`
             # with the rows' folders and this tar in DIR uses them. ANNS: the dumps' frames.
+            # Sets whose full root is complete go first (nothing to make). Not beside a `medium` step: both are
+            # CPU-bound (session 16: the set missed its LIMIT and rescore's test scenes took 269 s beside it).
             end=$((SECONDS + ${LIMIT:-560} - ${MARGIN:-20}))
             RS="$JAXGRASP_CACHE/rescore"; mkdir -p "$RS/out"
+            ready=(); unmade=()
             for tgz in "${RESCORE:-.t3carry}"/t3-*.tgz; do
-                [ -f "$tgz" ] || { echo "rescore: no t3-<set>.tgz in ${RESCORE:-.t3carry}"; break; }
+                [ -f "$tgz" ] || continue
+                S=$(basename "$tgz" .tgz); S=${S#t3-}
+                if complete "$JAXGRASP_CACHE/$S"; then ready+=("$tgz"); else unmade+=("$tgz"); fi
+            done
+            [ $((${#ready[@]} + ${#unmade[@]})) -gt 0 ] || echo "rescore: no t3-<set>.tgz in ${RESCORE:-.t3carry}"
+            for tgz in "${ready[@]}" "${unmade[@]}"; do
                 S=$(basename "$tgz" .tgz); S=${S#t3-}; R="$JAXGRASP_CACHE/$S"
                 if ! complete "$R"; then
                     R="$JAXGRASP_CACHE/${S}_test"; left=$((end - SECONDS))
