@@ -71,6 +71,8 @@ for s in "${steps[@]}"; do
             # and never start from an unfinished ms (train.init_from takes its latest checkpoint).
             # A row takes ~240-330 s on an H100 after the ~310-360 s set (session 14: ms, geo, msgeo in ~1,030 s).
             # EVAL_STRIDE: every n-th test frame (eval.ann_stride); REFS=0: no baseline / oracle on the base row.
+            # NODETECT="ms": with DETECT=1, those rows count as finished once trained (no dump yet; a later call
+            # without NODETECT detects them), so a short budget goes to the rows after them.
             # DETECT=1: no scoring inside the trainer (eval.enabled=False); `jaxgrasp.detect` writes the test
             # frames' dump (ANNS: frame ids, default all), then `jaxgrasp.evaluate` scores it here, on the test
             # scenes it was detected on, into t3-<set>-<row>/ap_gpu.json (SCORE=0: not; bench/table3.py then
@@ -90,8 +92,11 @@ for s in "${steps[@]}"; do
                 local cfg=${1%%+*} seed=""; [ "$cfg" != "$1" ] && seed=${1#*+}
                 local MS="$JAXGRASP_CACHE/runs/t3-$S-${EPOCHS:-paper}-ms"
                 local R="$STAGE/t3-$S-$row"
+                # NODETECT="ms ...": rows trained with DETECT=1's settings whose detection waits for a later call
+                # without them (their time goes to the rows after them: msgeo needs only ms's checkpoint)
+                local det=${DETECT:-0}; case " ${NODETECT:-} " in *" $row "*) det=0 ;; esac
                 # finished: trained (DONE) and, with DETECT=1, its dump written (DUMPED) and scored (SCORED)
-                t3_finished() { [ -f "$W/DONE" ] && { [ "${DETECT:-0}" != 1 ] || { [ -f "$W/DUMPED" ] \
+                t3_finished() { [ -f "$W/DONE" ] && { [ "$det" != 1 ] || { [ -f "$W/DUMPED" ] \
                     && { [ "${SCORE:-1}" = 0 ] || [ -f "$W/SCORED" ]; }; }; }; }
                 if t3_finished; then echo "$row: done"; return 0; fi
                 if [ "$cfg" = msgeo ] || [ "$cfg" = msft ]; then
@@ -111,7 +116,7 @@ for s in "${steps[@]}"; do
                 [ -f "$W/DONE" ] || { timeout -k 20 "$left" python -m jaxgrasp.train \
                     --config "configs/msgeograsp.py:$cfg-gpu" --workdir "$W" "${extra[@]}" && touch "$W/DONE"; }
                 cp "$W"/config.json "$W"/metrics.jsonl "$W"/eval.jsonl "$R/" 2>/dev/null
-                if [ "${DETECT:-0}" = 1 ] && [ -f "$W/DONE" ]; then
+                if [ "$det" = 1 ] && [ -f "$W/DONE" ]; then
                     left=$((end - SECONDS))  # an incomplete dump resumes in the next call (--skip-existing)
                     # (timeout 0 would mean no limit: a spent budget skips the step)
                     [ -f "$W/DUMPED" ] || { [ "$left" -ge 20 ] && timeout -k 10 "$left" python -m jaxgrasp.detect \
