@@ -71,13 +71,13 @@ for s in "${steps[@]}"; do
             # and never start from an unfinished ms (train.init_from takes its latest checkpoint).
             # A row takes ~240-330 s on an H100 after the ~310-360 s set (session 14: ms, geo, msgeo in ~1,030 s).
             # EVAL_STRIDE: every n-th test frame (eval.ann_stride); REFS=0: no baseline / oracle on the base row.
-            # NODETECT="ms": with DETECT=1, those rows count as finished once trained (no dump yet; a later call
-            # without NODETECT detects them), so a short budget goes to the rows after them.
             # DETECT=1: no scoring inside the trainer (eval.enabled=False); `jaxgrasp.detect` writes the test
             # frames' dump (ANNS: frame ids, default all), then `jaxgrasp.evaluate` scores it here, on the test
             # scenes it was detected on, into t3-<set>-<row>/ap_gpu.json (SCORE=0: not; bench/table3.py then
             # scores the dump on scenes regenerated where it runs, which session 15 found to differ in their
             # poses' bits: bench/scene_fingerprint.py).
+            # NODETECT="ms": with DETECT=1, those rows count as finished once trained (no dump yet; a later call
+            # without NODETECT detects them), so a short budget goes to the rows after them.
             # The training's and detection's time limits end MARGIN s (default 30) before LIMIT: the trainer's
             # SIGTERM checkpoint and the final tar fit in (session 15 lost a call's results when they did not).
             # Comes back as ONE file, $OUT/t3-<set>.tgz (the run tool returns at most 8 files a call, and no
@@ -92,8 +92,6 @@ for s in "${steps[@]}"; do
                 local cfg=${1%%+*} seed=""; [ "$cfg" != "$1" ] && seed=${1#*+}
                 local MS="$JAXGRASP_CACHE/runs/t3-$S-${EPOCHS:-paper}-ms"
                 local R="$STAGE/t3-$S-$row"
-                # NODETECT="ms ...": rows trained with DETECT=1's settings whose detection waits for a later call
-                # without them (their time goes to the rows after them: msgeo needs only ms's checkpoint)
                 local det=${DETECT:-0}; case " ${NODETECT:-} " in *" $row "*) det=0 ;; esac
                 # finished: trained (DONE) and, with DETECT=1, its dump written (DUMPED) and scored (SCORED)
                 t3_finished() { [ -f "$W/DONE" ] && { [ "$det" != 1 ] || { [ -f "$W/DUMPED" ] \
