@@ -11,10 +11,28 @@ set -uo pipefail
 cd "$(dirname "$0")/.."
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
 export JAXGRASP_CACHE="${JAXGRASP_CACHE:-/tmp/jaxgrasp_cache}"
+# JAX's persistent compilation cache: a step resumed in a later call, or compiled ahead by PREWARM, loads
+# its program (session 17: the +MS step's first step 154 s compiling, 19 s loaded)
+export JAX_COMPILATION_CACHE_DIR="${JAX_COMPILATION_CACHE_DIR:-$JAXGRASP_CACHE/xla}"
 OUT="${OUT:-bench/gpu_figures_$(date +%F)}"
 mkdir -p "$OUT"
 ROOT="$JAXGRASP_CACHE/tiny"
 complete() { grep -qs '"complete": true' "$1/synth_summary.json"; }  # a set root the synth calls complete
+S="${SET:-medium}"  # the set of the medium / table3 / PREWARM steps
+# T3_ARGS: the config overrides of Table III row $1 ("<row>" or "<row>+<seed>") on set $S, for its training
+# (table3) and for its compile ahead of the data (medium's PREWARM); the config is configs/msgeograsp.py:<row>-gpu
+t3_args() {
+    local cfg=${1%%+*} seed=""; [ "$cfg" != "$1" ] && seed=${1#*+}
+    T3_ARGS=("data.synth_variant=$S")
+    [ -n "${EPOCHS:-}" ] && T3_ARGS+=("train.epochs=$EPOCHS")
+    { [ "$cfg" = msgeo ] || [ "$cfg" = msft ]; } && T3_ARGS+=("train.init_from=$JAXGRASP_CACHE/runs/t3-$S-${EPOCHS:-paper}-ms")
+    [ -n "$seed" ] && T3_ARGS+=("seed=$seed")
+    [ -n "${EVAL_STRIDE:-}" ] && T3_ARGS+=("eval.ann_stride=$EVAL_STRIDE")
+    [ "${DETECT:-0}" = 1 ] && T3_ARGS+=("eval.enabled=False")
+    # baseline / oracle: once, with the base row
+    { [ "$1" != base ] || [ "${REFS:-1}" = 0 ]; } && T3_ARGS+=("eval.references=()")  # (base+n: none)
+    return 0
+}
 steps=("$@")
 [ ${#steps[@]} -eq 0 ] && steps=(fps eval train msgeo agreement)
 if [[ " ${steps[*]} " =~ \ (eval|train|msgeo)\  ]] && [ ! -f "$ROOT/synth_summary.json" ]; then
@@ -39,9 +57,21 @@ for s in "${steps[@]}"; do
             # depth) into the cache (resumable)
             # + the test scenes' fingerprints (bench/scene_fingerprint.py): compare them with those of the test scenes
             # regenerated where the dumps are scored (poses must be equal there)
-            timeout "${LIMIT:-560}" python -m jaxgrasp.synth --config "configs/synth.py:${SET:-medium}" \
-                --out "$JAXGRASP_CACHE/${SET:-medium}" --quiet \
-            && python bench/scene_fingerprint.py "$JAXGRASP_CACHE/${SET:-medium}" --out "$OUT/fingerprint-${SET:-medium}.json" ;;
+            # PREWARM="ms msgeo": meanwhile, one after another, those Table III rows' training steps compiled into the
+            # persistent cache (`jaxgrasp.train --compile-only`, same overrides as table3's, so set EPOCHS / DETECT /
+            # REFS as there; the frame count predicted from the set's config), so their runs skip the compile
+            # (75-155 s a row); $OUT/prewarm-<row>.txt. The step waits for them (within LIMIT) before it ends.
+            end=$((SECONDS + ${LIMIT:-560})) pw=""
+            if [ -n "${PREWARM:-}" ]; then
+                ( for row in $PREWARM; do t3_args "$row"; left=$((end - SECONDS)); [ "$left" -ge 30 ] || break
+                    timeout -k 10 "$left" python -m jaxgrasp.train --compile-only \
+                        --config "configs/msgeograsp.py:${row%%+*}-gpu" "${T3_ARGS[@]}" > "$OUT/prewarm-$row.txt" 2>&1
+                    echo "prewarm $row: rc $?"; done ) & pw=$!
+            fi
+            timeout "${LIMIT:-560}" python -m jaxgrasp.synth --config "configs/synth.py:$S" \
+                --out "$JAXGRASP_CACHE/$S" --quiet \
+            && python bench/scene_fingerprint.py "$JAXGRASP_CACHE/$S" --out "$OUT/fingerprint-$S.json"
+            rc=$?; [ -n "$pw" ] && wait "$pw"; (exit $rc) ;;
         econ)  # issue 8: EconomicGrasp on medium (resumes from its workdir; rerun until the AP table comes)
             W="$JAXGRASP_CACHE/runs/${ECON_RUN:-econ-gpu}"  # ECON_RUN: another run folder (an A/B beside it)
             timeout "${LIMIT:-560}" python -m jaxgrasp.train --config configs/economicgrasp.py:gpu --workdir "$W" \
@@ -83,13 +113,12 @@ for s in "${steps[@]}"; do
             # Comes back as ONE file, $OUT/t3-<set>.tgz (the run tool returns at most 8 files a call, and no
             # folders as deep as dump/scene_*/realsense/): t3-<set>-<row>/ with config.json, metrics.jsonl,
             # eval.jsonl, log.txt and dump.tgz; `python bench/table3.py --results DIR` unpacks it.
-            S="${SET:-medium}"
             end=$((SECONDS + ${LIMIT:-560} - ${MARGIN:-30}))
             STAGE="$JAXGRASP_CACHE/t3out/$S"  # what comes back, tarred at the end
             # A row "<row>+<n>" (e.g. base+1) trains that row again with seed=n: the seed-to-seed spread.
             t3_row() {  # one row: train (resumable), detect; what comes back in $STAGE/t3-$S-$row/
                 local row=$1 W="$JAXGRASP_CACHE/runs/t3-$S-${EPOCHS:-paper}-$1" left
-                local cfg=${1%%+*} seed=""; [ "$cfg" != "$1" ] && seed=${1#*+}
+                local cfg=${1%%+*}
                 local MS="$JAXGRASP_CACHE/runs/t3-$S-${EPOCHS:-paper}-ms"
                 local R="$STAGE/t3-$S-$row"
                 local det=${DETECT:-0}; case " ${NODETECT:-} " in *" $row "*) det=0 ;; esac
@@ -101,18 +130,11 @@ for s in "${steps[@]}"; do
                     while [ ! -f "$MS/DONE" ] && [ $((end - SECONDS)) -ge 90 ]; do sleep 10; done
                     [ -f "$MS/DONE" ] || { echo "$row: ms not finished"; return 1; }
                 fi
-                local extra=("data.synth_variant=$S")
-                [ -n "${EPOCHS:-}" ] && extra+=("train.epochs=$EPOCHS")
-                { [ "$cfg" = msgeo ] || [ "$cfg" = msft ]; } && extra+=("train.init_from=$MS")
-                [ -n "$seed" ] && extra+=("seed=$seed")
-                [ -n "${EVAL_STRIDE:-}" ] && extra+=("eval.ann_stride=$EVAL_STRIDE")
-                [ "${DETECT:-0}" = 1 ] && extra+=("eval.enabled=False")
-                # baseline / oracle: once, with the base row
-                { [ "$row" != base ] || [ "${REFS:-1}" = 0 ]; } && extra+=("eval.references=()")  # (base+n: none)
+                t3_args "$row"
                 left=$((end - SECONDS)); [ "$left" -lt 60 ] && { echo "$row: no time left"; return 1; }
                 # SIGTERM from timeout: the trainer checkpoints the step it is on and exits 143; the next call resumes
                 [ -f "$W/DONE" ] || { timeout -k 20 "$left" python -m jaxgrasp.train \
-                    --config "configs/msgeograsp.py:$cfg-gpu" --workdir "$W" "${extra[@]}" && touch "$W/DONE"; }
+                    --config "configs/msgeograsp.py:$cfg-gpu" --workdir "$W" "${T3_ARGS[@]}" && touch "$W/DONE"; }
                 cp "$W"/config.json "$W"/metrics.jsonl "$W"/eval.jsonl "$R/" 2>/dev/null
                 if [ "$det" = 1 ] && [ -f "$W/DONE" ]; then
                     left=$((end - SECONDS))  # an incomplete dump resumes in the next call (--skip-existing)
@@ -159,23 +181,23 @@ for s in "${steps[@]}"; do
             ready=(); unmade=()
             for tgz in "${RESCORE:-.t3carry}"/t3-*.tgz; do
                 [ -f "$tgz" ] || continue
-                S=$(basename "$tgz" .tgz); S=${S#t3-}
-                if complete "$JAXGRASP_CACHE/$S"; then ready+=("$tgz"); else unmade+=("$tgz"); fi
+                RSET=$(basename "$tgz" .tgz); RSET=${RSET#t3-}
+                if complete "$JAXGRASP_CACHE/$RSET"; then ready+=("$tgz"); else unmade+=("$tgz"); fi
             done
             [ $((${#ready[@]} + ${#unmade[@]})) -gt 0 ] || echo "rescore: no t3-<set>.tgz in ${RESCORE:-.t3carry}"
             for tgz in "${ready[@]}" "${unmade[@]}"; do
-                S=$(basename "$tgz" .tgz); S=${S#t3-}; R="$JAXGRASP_CACHE/$S"
+                RSET=$(basename "$tgz" .tgz); RSET=${RSET#t3-}; R="$JAXGRASP_CACHE/$RSET"
                 if ! complete "$R"; then
-                    R="$JAXGRASP_CACHE/${S}_test"; left=$((end - SECONDS))
+                    R="$JAXGRASP_CACHE/${RSET}_test"; left=$((end - SECONDS))
                     complete "$R" || { [ "$left" -ge 30 ] && timeout -k 10 "$left" python -m jaxgrasp.synth \
-                        --config "configs/synth.py:$S" --out "$R" --workers "${WORKERS:-$(nproc)}" --quiet \
+                        --config "configs/synth.py:$RSET" --out "$R" --workers "${WORKERS:-$(nproc)}" --quiet \
                         scenes.train=0 labels=False derived=False; }
-                    complete "$R" || { echo "$S: test scenes not complete"; continue; }
+                    complete "$R" || { echo "$RSET: test scenes not complete"; continue; }
                 fi
-                [ -f "$RS/out/fingerprint-$S.json" ] \
-                    || python bench/scene_fingerprint.py "$R" --out "$RS/out/fingerprint-$S.json"
-                mkdir -p "$RS/in-$S" && tar xzf "$tgz" -C "$RS/in-$S"
-                for d in "$RS/in-$S"/t3-"$S"-*/; do
+                [ -f "$RS/out/fingerprint-$RSET.json" ] \
+                    || python bench/scene_fingerprint.py "$R" --out "$RS/out/fingerprint-$RSET.json"
+                mkdir -p "$RS/in-$RSET" && tar xzf "$tgz" -C "$RS/in-$RSET"
+                for d in "$RS/in-$RSET"/t3-"$RSET"-*/; do
                     row=$(basename "$d"); o="$RS/out/$row"; left=$((end - SECONDS))
                     [ -f "$d/dump.tgz" ] && [ ! -f "$o/ap_gpu.json" ] && [ "$left" -ge 20 ] || continue
                     mkdir -p "$o" && rm -rf "$d/dump" && tar xzf "$d/dump.tgz" -C "$d" \
@@ -183,13 +205,13 @@ for s in "${steps[@]}"; do
                             --camera realsense ${ANNS:+--anns $ANNS} --quiet --out "$o/ap_gpu.json.part" \
                         && mv "$o/ap_gpu.json.part" "$o/ap_gpu.json" && echo "$row: scored"
                 done
-                left=$((end - SECONDS)); A="$RS/antipodal-$S"
-                [ -f "$RS/out/ref-antipodal-$S.json" ] || { [ "$left" -ge 30 ] && timeout -k 10 "$left" \
+                left=$((end - SECONDS)); A="$RS/antipodal-$RSET"
+                [ -f "$RS/out/ref-antipodal-$RSET.json" ] || { [ "$left" -ge 30 ] && timeout -k 10 "$left" \
                     python -m jaxgrasp.baseline --root "$R" --dump "$A" --method antipodal --split all \
                         --camera realsense ${ANNS:+--anns $ANNS} --quiet \
                     && timeout -k 10 $((end - SECONDS > 1 ? end - SECONDS : 1)) python -m jaxgrasp.evaluate \
                         --root "$R" --dump "$A" --split all --camera realsense ${ANNS:+--anns $ANNS} --quiet \
-                        --out "$RS/out/ref-antipodal-$S.json"; }
+                        --out "$RS/out/ref-antipodal-$RSET.json"; }
             done
             tar czf "$OUT/t3-rescore.tgz" -C "$RS/out" . ;;
         agreement)  # issue 5: analytic vs MJX agreement on a larger sample

@@ -5,6 +5,8 @@ Usage::
     python -m jaxgrasp.train --config configs/economicgrasp.py[:variant] --workdir DIR [key=value ...]
     python -m jaxgrasp.train --config configs/economicgrasp.py:small --workdir /tmp/econ   # ~1 min on a CPU
     python -m jaxgrasp.train                      # configs/msgeograsp.py:msgeo-demo in workdir/train, ~10 min CPU
+    JAX_COMPILATION_CACHE_DIR=C python -m jaxgrasp.train --compile-only --config ... [key=value ...]
+        # the step compiled into the persistent cache C, no data needed (compile_step); the run then loads it
 
 What a run does (``train_and_evaluate(config, workdir)``):
 
@@ -324,6 +326,27 @@ class _Prefetch:
         self._thread.join(timeout=10)
 
 
+def training_frames(root, data: ml_collections.ConfigDict) -> tuple[list[tuple[int, str, int]], list[int]]:
+    """The training frames of ``root`` (a ``graspnet.GraspNetRoot``) under ``data``: the (scene,
+    camera, ann) of every ``data.split`` scene's frame of a ``data.cameras`` camera that has a
+    graspness file, the scene having economic labels, in scene / camera / ann order; and the
+    scene ids skipped for lacking economic labels."""
+    from jaxgrasp.data import derived
+
+    frames, no_econ = [], []
+    for s in root.scene_ids(data.split):
+        if not derived.economic_path(root.root, s).is_file():
+            no_econ.append(s)
+            continue
+        for c in root.cameras(s):
+            if c not in tuple(data.cameras):
+                continue
+            for a in root.ann_ids(s, c):
+                if derived.graspness_path(root.root, s, c, a).is_file():
+                    frames.append((s, c, a))
+    return frames, no_econ
+
+
 class TrainData:
     """Fixed-shape training batches from a GraspNet-layout root (module docstring).
 
@@ -349,17 +372,7 @@ class TrainData:
         scenes = self.root.scene_ids(data.split)
         if not scenes:
             raise FileNotFoundError(f"TrainData: {self.root.root} has no {data.split!r} scenes")
-        frames, no_econ = [], []
-        for s in scenes:
-            if not derived.economic_path(self.root.root, s).is_file():
-                no_econ.append(s)
-                continue
-            for c in self.root.cameras(s):
-                if c not in tuple(data.cameras):
-                    continue
-                for a in self.root.ann_ids(s, c):
-                    if derived.graspness_path(self.root.root, s, c, a).is_file():
-                        frames.append((s, c, a))
+        frames, no_econ = training_frames(self.root, data)
         if not frames:
             raise FileNotFoundError(
                 f"TrainData: no {data.split!r} frame of {self.root.root} (cameras {tuple(data.cameras)}) has derived "
@@ -853,6 +866,120 @@ class _StopSignals:
         self._old = {}
 
 
+def _check_train_fields(tc: ml_collections.ConfigDict) -> jax.sharding.Mesh:
+    """Validates ``train``'s counts; returns the data-parallel mesh (its devices divide the batch)."""
+    for name in ("batch_size", "num_steps", "checkpoint_every", "log_every", "keep_checkpoints"):
+        v = tc[name]
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise ValueError(f"train.{name}: expected an int >= 1, got {v!r}")
+    mesh = make_mesh(int(tc.get("num_devices", 0)))
+    if int(tc.batch_size) % mesh.devices.size:
+        raise ValueError(f"train.batch_size {tc.batch_size} is not a multiple of the {mesh.devices.size} devices of "
+                         "the mesh (set train.num_devices, or a batch size divisible by it)")
+    return mesh
+
+
+def resolve_num_steps(tc: ml_collections.ConfigDict, num_frames: int) -> int:
+    """``train.num_steps`` of a run over ``num_frames`` training frames: with ``train.epochs`` > 0,
+    ceil(epochs x num_frames / batch_size) (at least 1), written into ``tc``; else ``train.num_steps``
+    as it is. The cosine schedule's length is a constant of the compiled step."""
+    epochs = tc.get("epochs", 0)
+    if isinstance(epochs, bool) or not isinstance(epochs, (int, float)) or epochs < 0:
+        raise ValueError(f"train.epochs: expected a number >= 0 (0 = use train.num_steps), got {epochs!r}")
+    if epochs > 0:  # the schedule's length follows the training set
+        tc.num_steps = max(1, math.ceil(float(epochs) * int(num_frames) / int(tc.batch_size)))
+    return int(tc.num_steps)
+
+
+def predicted_training_frames(synth_cfg: ml_collections.ConfigDict, data: ml_collections.ConfigDict) -> int:
+    """The number of training frames ``TrainData`` finds in a complete root made by ``jaxgrasp.synth``
+    from ``synth_cfg`` (``configs/synth.py``), read with ``data``: ``scenes.train`` x the frames of
+    ``synth.derived_frames`` whose camera is in ``data.cameras``. Raises ValueError where the set
+    has no training frames to predict (``data.split`` not "train", no graspness / economic labels)."""
+    from jaxgrasp import synth
+
+    if data.split != "train":
+        raise ValueError(f"predicted_training_frames: data.split {data.split!r}: only 'train' (synth's scenes.train)")
+    kinds = synth.derived_kinds(synth_cfg) if synth_cfg.labels and synth_cfg.derived else ()
+    if "graspness" not in kinds or "economic" not in kinds:
+        raise ValueError(f"predicted_training_frames: the set makes no graspness + economic labels "
+                         f"(labels {synth_cfg.labels}, derived {synth_cfg.derived}, kinds {kinds})")
+    per_scene = sum(1 for c, _ in synth.derived_frames(synth_cfg) if c in tuple(data.cameras))
+    return int(synth_cfg.scenes.train) * per_scene
+
+
+def compile_step(config: ml_collections.ConfigDict, *, num_frames: int | None = None,
+                 quiet: bool = True) -> dict[str, Any]:
+    """Compiles ``config``'s training step, the one ``train_and_evaluate(config, ...)`` runs, without
+    data and without running it (``python -m jaxgrasp.train --compile-only``).
+
+    With JAX's persistent compilation cache on (``JAX_COMPILATION_CACHE_DIR`` or
+    ``jax_compilation_cache_dir``), a later run of the same config loads the program instead of
+    compiling it, so the compile (~75-150 s on the GPU machine for the MSGeoGrasp rows) can overlap
+    making the data. The program depends only on the config: the batch's shapes and dtypes are
+    fixed by it (B = ``train.batch_size``, N = ``data.num_points``, L = ``data.label_capacity``,
+    V = ``model.num_views``, K = ``data.max_objects``; ``TrainData``'s arrays) and so is the
+    sharding (``train.num_devices``); and, through the cosine schedule's length, on
+    ``train.num_steps``, which ``train.epochs`` > 0 derives from the number of training frames:
+    ``num_frames`` when given, else counted in ``data.root``, else (``data.root`` empty) predicted
+    for the synthetic default from ``configs/synth.py:<data.synth_variant>``
+    (``predicted_training_frames``; the set need not exist yet).
+
+    Returns {"num_steps", "num_frames" (None with epochs 0), "frames_from" ("given", "root",
+    "predicted", None), "compile_s", "cache_dir" (None: no persistent cache, the compile is then
+    only timed), "batch": {key: [shape, dtype]}}.
+    """
+    from jaxgrasp import synth
+    from jaxgrasp.data import econ_targets, graspnet
+
+    config = ml_collections.ConfigDict(config.to_dict())  # num_steps is resolved on a copy
+    tc, data = config.train, config.data
+    mesh = _check_train_fields(tc)
+    _, split = shardings(mesh)
+    epochs = tc.get("epochs", 0)
+    frames_from = None
+    if isinstance(epochs, (int, float)) and not isinstance(epochs, bool) and epochs > 0:
+        if num_frames is not None:
+            if isinstance(num_frames, bool) or not isinstance(num_frames, int) or num_frames < 1:
+                raise ValueError(f"compile_step: num_frames: expected an int >= 1, got {num_frames!r}")
+            frames_from = "given"
+        elif data.root:
+            num_frames = len(training_frames(graspnet.GraspNetRoot(data.root), data)[0])
+            if not num_frames:
+                raise FileNotFoundError(f"compile_step: {data.root} has no training frame with derived labels "
+                                        f"(split {data.split!r}, cameras {tuple(data.cameras)})")
+            frames_from = "root"
+        else:
+            num_frames = predicted_training_frames(
+                config_lib.load_config(f"{synth.DEFAULT_CONFIG}:{data.synth_variant}"), data)
+            frames_from = "predicted"
+    else:
+        num_frames = None
+    resolve_num_steps(tc, num_frames or 0)
+    b, n = int(tc.batch_size), int(data.num_points)
+    shapes = {"points": ((b, n, 3), np.float32), "point_mask": ((b, n), np.bool_),
+              "objectness": ((b, n), np.int32), "graspness": ((b, n), np.float32)}
+    layout = econ_targets.target_layout(int(data.label_capacity), int(config.model.num_views), int(data.max_objects))
+    shapes.update({k: ((b, *shape), dt) for k, (shape, dt, _) in layout.items()})
+    if tuple(shapes) != _BATCH_KEYS:
+        raise AssertionError(f"compile_step: batch keys {tuple(shapes)} != TrainData's {_BATCH_KEYS}")
+    batch = {k: jax.ShapeDtypeStruct(shape, dt, sharding=split) for k, (shape, dt) in shapes.items()}
+    graphdef, state, step_fn = init_train_state(config, mesh)
+    rng = jax.random.fold_in(jax.random.key(int(config.seed) + 1), 0)  # as train_and_evaluate's step keys
+    t0 = time.perf_counter()
+    step_fn.lower(state, batch, rng).compile()
+    dt = time.perf_counter() - t0
+    cache_dir = jax.config.jax_compilation_cache_dir or None
+    if not quiet:
+        print(f"train: compiled the step for {tc.num_steps} steps (batch {b}, {n} points) in {dt:.1f} s"
+              + (f", {num_frames} training frames ({frames_from})" if num_frames else "")
+              + (f"; persistent cache {cache_dir}" if cache_dir else
+                 "; no persistent cache (JAX_COMPILATION_CACHE_DIR unset): a later run compiles again"), flush=True)
+    return {"num_steps": int(tc.num_steps), "num_frames": num_frames, "frames_from": frames_from,
+            "compile_s": dt, "cache_dir": cache_dir,
+            "batch": {k: [list(shape), np.dtype(dt_).name] for k, (shape, dt_) in shapes.items()}}
+
+
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.PathLike) -> dict[str, Any]:
     """Train ``config`` in ``workdir``, resuming from its latest checkpoint (module docstring).
 
@@ -865,27 +992,14 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     workdir = pathlib.Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     tc = config.train
-    for name in ("batch_size", "num_steps", "checkpoint_every", "log_every", "keep_checkpoints"):
-        v = tc[name]
-        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-            raise ValueError(f"train.{name}: expected an int >= 1, got {v!r}")
+    mesh = _check_train_fields(tc)
     progress = bool(tc.progress)
-    mesh = make_mesh(int(tc.get("num_devices", 0)))
-    n_dev = mesh.devices.size
-    if int(tc.batch_size) % n_dev:
-        raise ValueError(f"train.batch_size {tc.batch_size} is not a multiple of the {n_dev} devices of the mesh "
-                         "(set train.num_devices, or a batch size divisible by it)")
     repl, split = shardings(mesh)
 
     root = config.data.root or default_data_root(config.data.synth_variant, quiet=not progress)
     data = TrainData(root, config.data, tc.batch_size, config.seed)
-    epochs = tc.get("epochs", 0)
-    if isinstance(epochs, bool) or not isinstance(epochs, (int, float)) or epochs < 0:
-        data.close()
-        raise ValueError(f"train.epochs: expected a number >= 0 (0 = use train.num_steps), got {epochs!r}")
-    if epochs > 0:  # the schedule's length follows the training set
-        tc.num_steps = max(1, math.ceil(float(epochs) * len(data.frames) / int(tc.batch_size)))
     try:
+        resolve_num_steps(tc, len(data.frames))
         _check_resume_config(config, workdir / "config.json")
     except ValueError:
         data.close()
@@ -1029,7 +1143,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
             "stopped": signal.Signals(stopped[1]).name if stopped else None,
             "steps_per_s": float(np.mean(rates)) if rates else None, "workdir": str(workdir),
             "eval": evals[-1] if evals else None, "evals": [e for e in evals if e is not None],
-            "devices": int(n_dev)}
+            "devices": int(mesh.devices.size)}
 
 
 def _format_eval(res: dict[str, Any]) -> str:
@@ -1044,10 +1158,22 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m jaxgrasp.train", description=__doc__.split("\n\n")[0])
     parser.add_argument("--config", default=DEFAULT_CONFIG, help="configs/<name>.py[:variant]")
     parser.add_argument("--workdir", default="workdir/train", help="run folder (config, checkpoints, metrics)")
+    parser.add_argument("--compile-only", action="store_true",
+                        help="compile the training step into JAX's persistent cache (JAX_COMPILATION_CACHE_DIR) "
+                             "and exit, without data: a later run of the same config loads it (compile_step)")
+    parser.add_argument("--frames", type=int, default=None,
+                        help="with --compile-only and train.epochs > 0: the number of training frames (default: "
+                             "counted in data.root, or predicted for the synthetic default)")
     parser.add_argument("overrides", nargs="*", help="config overrides, key=value")
     args = parser.parse_args(argv)
+    if args.frames is not None and not args.compile_only:
+        print("jaxgrasp.train: error: --frames goes with --compile-only (a run counts its frames)", file=sys.stderr)
+        return 2
     try:
         cfg = config_lib.apply_overrides(config_lib.load_config(args.config), args.overrides)
+        if args.compile_only:
+            compile_step(cfg, num_frames=args.frames, quiet=False)
+            return 0
         res = train_and_evaluate(cfg, args.workdir)
     except NonFiniteLossError as e:
         print(f"jaxgrasp.train: stopped: {e}", file=sys.stderr)

@@ -24,10 +24,9 @@ NUM_STEPS = 16  # every run here: same schedule, one compile
 RESUME_TOL = 1e-5  # losses of a resumed run vs the uninterrupted one (same seeds, same CPU)
 
 
-@pytest.fixture(scope="module")
-def root(tmp_path_factory):
-    """1 train + 1 test_seen scene, 2 objects, 2 views of one camera at 160x90, coarse labels, derived on
-    every frame."""
+def _root_synth_cfg():
+    """The synth config of ``root``: 1 train + 1 test_seen scene, 2 objects, 2 views of one camera at
+    160x90, coarse labels, derived on every frame."""
     cfg = config_lib.load_config(f"{SYNTH}:tiny_clean")
     cfg.scenes.train, cfg.scenes.test_seen, cfg.scenes.test_similar, cfg.scenes.test_novel = 1, 1, 0, 0
     cfg.objects_per_scene = (2, 2)
@@ -38,6 +37,13 @@ def root(tmp_path_factory):
     cfg.labels, cfg.derived = True, True
     cfg.label_spacing = 0.03
     cfg.derived_view_stride = 1
+    return cfg
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory):
+    """``_root_synth_cfg``'s set."""
+    cfg = _root_synth_cfg()
     out = tmp_path_factory.mktemp("train_root")
     s = synth.run(cfg, out, quiet=True)
     assert s["complete"] and s["derived_frames_written"] == 4
@@ -509,6 +515,58 @@ def test_sharded_step_equals_single_device(root, tmp_path):
         assert st["grad_rel"] < GRAD_TOL, (s, st["grad_rel"])
     assert len({st["m1"]["loss"] for st in res["steps"]}) == 3  # three different batches
     assert res["trainer"] == {"devices": 4, "step": 3, "lines": 3}
+
+
+def test_compile_only_fills_the_persistent_cache_a_run_then_loads(root, tmp_path, capsys):
+    """``python -m jaxgrasp.train --compile-only`` compiles, without data, the very program the run of
+    the same config compiles: after it, in a fresh persistent cache, the run (train.epochs=2: num_steps
+    from the root's 2 frames) adds no cache entry, the step's included (a different program, e.g. another
+    schedule length or batch shape, would add a second ``jit__step`` entry). Also: the frame count the
+    compile predicts for the synthetic default equals what ``TrainData`` finds (here and, from the
+    config's numbers, on the GPU set medium_clean), and bad ``--frames`` exits 2."""
+    import os
+    import subprocess
+    import sys
+
+    from jaxgrasp.data import graspnet
+
+    c = _cfg(root, epochs=2)
+    found = T.training_frames(graspnet.GraspNetRoot(root), c.data)[0]
+    assert T.predicted_training_frames(_root_synth_cfg(), c.data) == len(found) == 2
+    assert T.resolve_num_steps(c.train, len(found)) == 2 == c.train.num_steps  # ceil(2 epochs x 2 frames / B 2)
+    med = config_lib.load_config(f"{SYNTH}:medium_clean")
+    gpu = config_lib.load_config(f"{REPO}/configs/msgeograsp.py:ms-gpu")
+    assert med.derived_view_stride == 1
+    assert T.predicted_training_frames(med, gpu.data) == med.scenes.train * len(med.cameras) * med.num_views
+    c.data.split = "test"
+    with pytest.raises(ValueError, match="only 'train'"):
+        T.predicted_training_frames(med, c.data)
+
+    cache = tmp_path / "xla_cache"
+    env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(cache), "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
+           "JAX_PLATFORMS": "cpu"}
+    args = ["--config", f"{CONFIG}:small", f"data.root={str(root)!r}", "data.cameras=('realsense',)",
+            "train.epochs=2", "train.log_every=1", "train.progress=False", "eval.enabled=False"]
+
+    def cli(*extra):
+        r = subprocess.run([sys.executable, "-m", "jaxgrasp.train", *extra, *args], env=env, capture_output=True,
+                           text=True, timeout=600)
+        assert r.returncode == 0, r.stderr[-3000:]
+        return r.stdout
+
+    out = cli("--compile-only")
+    assert "compiled the step for 2 steps" in out and "2 training frames (root)" in out and str(cache) in out
+    before = sorted(p.name for p in cache.iterdir())
+    assert len([n for n in before if n.startswith("jit__step-")]) == 1
+    out = cli("--workdir", str(tmp_path / "wd"))
+    assert "step 2" in out
+    assert sorted(p.name for p in cache.iterdir()) == before
+
+    assert T.main(["--frames", "3", "--workdir", str(tmp_path / "cw"), *args]) == 2
+    assert not (tmp_path / "cw").exists()  # refused before the run starts
+    assert T.main(["--compile-only", "--frames", "0", *args]) == 2
+    err = capsys.readouterr().err
+    assert "--frames goes with --compile-only" in err and "num_frames: expected an int >= 1, got 0" in err
 
 
 def test_default_data_root_generates_once(tmp_path, monkeypatch):
