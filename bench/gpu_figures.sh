@@ -11,9 +11,10 @@ set -uo pipefail
 cd "$(dirname "$0")/.."
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
 export JAXGRASP_CACHE="${JAXGRASP_CACHE:-/tmp/jaxgrasp_cache}"
-# JAX's persistent compilation cache: a step resumed in a later call, or compiled ahead by PREWARM, loads
-# its program (session 17: the +MS step's first step 154 s compiling, 19 s loaded)
-export JAX_COMPILATION_CACHE_DIR="${JAX_COMPILATION_CACHE_DIR:-$JAXGRASP_CACHE/xla}"
+# JAX's persistent compilation cache for the training steps (medium's PREWARM, table3): a step resumed in a later
+# call, or compiled ahead by PREWARM, loads its program (session 17: +MS's first step 154 s compiling, 19 s loaded).
+# Not set for the benchmark steps, which time compiles (a cached one would time a load); a caller's setting stands.
+train_cache() { export JAX_COMPILATION_CACHE_DIR="${JAX_COMPILATION_CACHE_DIR:-$JAXGRASP_CACHE/xla}"; }
 OUT="${OUT:-bench/gpu_figures_$(date +%F)}"
 mkdir -p "$OUT"
 ROOT="$JAXGRASP_CACHE/tiny"
@@ -61,7 +62,7 @@ for s in "${steps[@]}"; do
             # persistent cache (`jaxgrasp.train --compile-only`, same overrides as table3's, so set EPOCHS / DETECT /
             # REFS as there; the frame count predicted from the set's config), so their runs skip the compile
             # (75-155 s a row); $OUT/prewarm-<row>.txt. The step waits for them (within LIMIT) before it ends.
-            end=$((SECONDS + ${LIMIT:-560})) pw=""
+            end=$((SECONDS + ${LIMIT:-560})) pw=""; train_cache
             if [ -n "${PREWARM:-}" ]; then
                 ( for row in $PREWARM; do t3_args "$row"; left=$((end - SECONDS)); [ "$left" -ge 30 ] || break
                     timeout -k 10 "$left" python -m jaxgrasp.train --compile-only \
@@ -113,7 +114,7 @@ for s in "${steps[@]}"; do
             # Comes back as ONE file, $OUT/t3-<set>.tgz (the run tool returns at most 8 files a call, and no
             # folders as deep as dump/scene_*/realsense/): t3-<set>-<row>/ with config.json, metrics.jsonl,
             # eval.jsonl, log.txt and dump.tgz; `python bench/table3.py --results DIR` unpacks it.
-            end=$((SECONDS + ${LIMIT:-560} - ${MARGIN:-30}))
+            end=$((SECONDS + ${LIMIT:-560} - ${MARGIN:-30})); train_cache
             STAGE="$JAXGRASP_CACHE/t3out/$S"  # what comes back, tarred at the end
             # A row "<row>+<n>" (e.g. base+1) trains that row again with seed=n: the seed-to-seed spread.
             t3_row() {  # one row: train (resumable), detect; what comes back in $STAGE/t3-$S-$row/
