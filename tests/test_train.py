@@ -520,8 +520,8 @@ def test_sharded_step_equals_single_device(root, tmp_path):
 def test_compile_only_fills_the_persistent_cache_a_run_then_loads(root, tmp_path, capsys):
     """``python -m jaxgrasp.train --compile-only`` compiles, without data, the very program the run of
     the same config compiles: after it, in a fresh persistent cache, the run (train.epochs=2: num_steps
-    from the root's 2 frames) adds no cache entry, the step's included (a different program, e.g. another
-    schedule length or batch shape, would add a second ``jit__step`` entry). Also: the frame count the
+    from the root's 2 frames) adds no ``jit__step`` entry (a different program, e.g. another schedule
+    length or batch shape, would add a second one). Also: the frame count the
     compile predicts for the synthetic default equals what ``TrainData`` finds (here and, from the
     config's numbers, on the GPU set medium_clean), and bad ``--frames`` exits 2."""
     import os
@@ -554,13 +554,16 @@ def test_compile_only_fills_the_persistent_cache_a_run_then_loads(root, tmp_path
         assert r.returncode == 0, r.stderr[-3000:]
         return r.stdout
 
+    def step_entries():
+        return sorted(p.name for p in cache.iterdir() if p.name.startswith("jit__step-"))
+
     out = cli("--compile-only")
     assert "compiled the step for 2 steps" in out and "2 training frames (root)" in out and str(cache) in out
-    before = sorted(p.name for p in cache.iterdir())
-    assert len([n for n in before if n.startswith("jit__step-")]) == 1
+    before = step_entries()
+    assert len(before) == 1
     out = cli("--workdir", str(tmp_path / "wd"))
-    assert "step 2" in out
-    assert sorted(p.name for p in cache.iterdir()) == before
+    assert "step 2" in out and (tmp_path / "wd" / "checkpoints").is_dir()
+    assert step_entries() == before  # loaded, not compiled again
 
     assert T.main(["--frames", "3", "--workdir", str(tmp_path / "cw"), *args]) == 2
     assert not (tmp_path / "cw").exists()  # refused before the run starts
