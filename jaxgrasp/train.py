@@ -275,6 +275,20 @@ _BATCH_KEYS = ("points", "point_mask", "objectness", "graspness", "label_points"
                "label_vgraspness", "label_angle", "label_depth", "label_score", "label_width", "object_view_rot")
 
 
+def batch_layout(batch_size: int, num_points: int, label_capacity: int, num_views: int, num_objects: int
+                 ) -> dict[str, tuple[tuple[int, ...], Any]]:
+    """``{key: (shape, dtype)}`` of a training batch (``TrainData``), in ``_BATCH_KEYS`` order:
+    B = batch_size, N = num_points, L = label_capacity, V = num_views, K = num_objects."""
+    from jaxgrasp.data import econ_targets
+
+    b, n = int(batch_size), int(num_points)
+    out = {"points": ((b, n, 3), np.float32), "point_mask": ((b, n), np.bool_),
+           "objectness": ((b, n), np.int32), "graspness": ((b, n), np.float32)}
+    layout = econ_targets.target_layout(int(label_capacity), int(num_views), int(num_objects))
+    out.update({k: ((b, *shape), dt) for k, (shape, dt, _) in layout.items()})
+    return out
+
+
 class _Prefetch:
     """Runs an iterator in a daemon thread, ``size`` items ahead; re-raises its errors."""
 
@@ -401,15 +415,10 @@ class TrainData:
                  ) -> dict[str, np.ndarray]:
         """The training batch of global ``step`` from the loader's ``batch``: the (B, ...) arrays of
         ``_BATCH_KEYS``, sample i's slice filled by ``_sample_targets`` (in ``pool`` when given)."""
-        from jaxgrasp.data import econ_targets
-
         b = self.batch_size
-        n = batch["points"].shape[1]
-        out = {"points": np.empty((b, n, 3), np.float32), "point_mask": np.empty((b, n), bool),
-               "objectness": np.empty((b, n), np.int32), "graspness": np.empty((b, n), np.float32)}
-        layout = econ_targets.target_layout(int(self.data.label_capacity), self._num_views,
-                                            batch["object_poses"].shape[1])
-        out.update({k: np.empty((b, *shape), dt) for k, (shape, dt, _) in layout.items()})
+        out = {k: np.empty(shape, dt) for k, (shape, dt) in batch_layout(
+            b, batch["points"].shape[1], self.data.label_capacity, self._num_views,
+            batch["object_poses"].shape[1]).items()}
         jobs = [(self._sample_targets, step, batch, i, {k: v[i] for k, v in out.items()}) for i in range(b)]
         if pool is None:
             for f, *args in jobs:
@@ -879,13 +888,19 @@ def _check_train_fields(tc: ml_collections.ConfigDict) -> jax.sharding.Mesh:
     return mesh
 
 
+def _epochs(tc: ml_collections.ConfigDict) -> float:
+    """``train.epochs``, validated (a number >= 0; 0 = ``train.num_steps`` as set)."""
+    epochs = tc.get("epochs", 0)
+    if isinstance(epochs, bool) or not isinstance(epochs, (int, float)) or epochs < 0:
+        raise ValueError(f"train.epochs: expected a number >= 0 (0 = use train.num_steps), got {epochs!r}")
+    return epochs
+
+
 def resolve_num_steps(tc: ml_collections.ConfigDict, num_frames: int) -> int:
     """``train.num_steps`` of a run over ``num_frames`` training frames: with ``train.epochs`` > 0,
     ceil(epochs x num_frames / batch_size) (at least 1), written into ``tc``; else ``train.num_steps``
     as it is. The cosine schedule's length is a constant of the compiled step."""
-    epochs = tc.get("epochs", 0)
-    if isinstance(epochs, bool) or not isinstance(epochs, (int, float)) or epochs < 0:
-        raise ValueError(f"train.epochs: expected a number >= 0 (0 = use train.num_steps), got {epochs!r}")
+    epochs = _epochs(tc)
     if epochs > 0:  # the schedule's length follows the training set
         tc.num_steps = max(1, math.ceil(float(epochs) * int(num_frames) / int(tc.batch_size)))
     return int(tc.num_steps)
@@ -930,15 +945,14 @@ def compile_step(config: ml_collections.ConfigDict, *, num_frames: int | None = 
     only timed), "batch": {key: [shape, dtype]}}.
     """
     from jaxgrasp import synth
-    from jaxgrasp.data import econ_targets, graspnet
+    from jaxgrasp.data import graspnet
 
-    config = ml_collections.ConfigDict(config.to_dict())  # num_steps is resolved on a copy
+    config = config.copy_and_resolve_references()  # num_steps is resolved on a copy
     tc, data = config.train, config.data
     mesh = _check_train_fields(tc)
     _, split = shardings(mesh)
-    epochs = tc.get("epochs", 0)
     frames_from = None
-    if isinstance(epochs, (int, float)) and not isinstance(epochs, bool) and epochs > 0:
+    if _epochs(tc) > 0:
         if num_frames is not None:
             if isinstance(num_frames, bool) or not isinstance(num_frames, int) or num_frames < 1:
                 raise ValueError(f"compile_step: num_frames: expected an int >= 1, got {num_frames!r}")
@@ -957,12 +971,7 @@ def compile_step(config: ml_collections.ConfigDict, *, num_frames: int | None = 
         num_frames = None
     resolve_num_steps(tc, num_frames or 0)
     b, n = int(tc.batch_size), int(data.num_points)
-    shapes = {"points": ((b, n, 3), np.float32), "point_mask": ((b, n), np.bool_),
-              "objectness": ((b, n), np.int32), "graspness": ((b, n), np.float32)}
-    layout = econ_targets.target_layout(int(data.label_capacity), int(config.model.num_views), int(data.max_objects))
-    shapes.update({k: ((b, *shape), dt) for k, (shape, dt, _) in layout.items()})
-    if tuple(shapes) != _BATCH_KEYS:
-        raise AssertionError(f"compile_step: batch keys {tuple(shapes)} != TrainData's {_BATCH_KEYS}")
+    shapes = batch_layout(b, n, data.label_capacity, config.model.num_views, data.max_objects)
     batch = {k: jax.ShapeDtypeStruct(shape, dt, sharding=split) for k, (shape, dt) in shapes.items()}
     graphdef, state, step_fn = init_train_state(config, mesh)
     rng = jax.random.fold_in(jax.random.key(int(config.seed) + 1), 0)  # as train_and_evaluate's step keys
