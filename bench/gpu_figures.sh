@@ -111,12 +111,35 @@ for s in "${steps[@]}"; do
             # without NODETECT detects them), so a short budget goes to the rows after them.
             # The training's and detection's time limits end MARGIN s (default 30) before LIMIT: the trainer's
             # SIGTERM checkpoint and the final tar fit in (session 15 lost a call's results when they did not).
+            # SHIP="ms msgeo": once trained, those rows' models (`jaxgrasp.train --export`: parameters and BatchNorm
+            # statistics, no optimizer state; bench/ship.py: ~55 MiB in parts of 15 MiB) come back as
+            # $OUT/model-<set>-<row>.part*, packed in the background while the lane goes on, so a trained row outlives
+            # the machine even when its detection does not fit (sessions 17 and 18 lost +MS+Geo trained). Deferred to
+            # the next call when $OUT would pass the run tool's 8 files or 64 MiB. Here: `python bench/ship.py unpack
+            # DIR/model-<set>-<row>.part* --out M`, then `python -m jaxgrasp.detect --workdir M ...`.
             # Comes back as ONE file, $OUT/t3-<set>.tgz (the run tool returns at most 8 files a call, and no
             # folders as deep as dump/scene_*/realsense/): t3-<set>-<row>/ with config.json, metrics.jsonl,
             # eval.jsonl, log.txt and dump.tgz; `python bench/table3.py --results DIR` unpacks it.
             end=$((SECONDS + ${LIMIT:-560} - ${MARGIN:-30})); train_cache
             STAGE="$JAXGRASP_CACHE/t3out/$S"  # what comes back, tarred at the end
             # A row "<row>+<n>" (e.g. base+1) trains that row again with seed=n: the seed-to-seed spread.
+            t3_ship() {  # $1 row, $2 its run folder: its model back once as $OUT/model-$S-$1.part* (SHIP)
+                local row=$1 W=$2 name="model-$S-$1" left=$((end - SECONDS))
+                [ -f "$W/SHIPPED" ] && return 0
+                [ "$left" -ge 60 ] || { echo "$row: no time left to ship the model"; return 1; }
+                rm -rf "$W/export" "$W/ship"
+                timeout -k 10 $((left - 20)) python -m jaxgrasp.train --workdir "$W" --export "$W/export" \
+                    && python bench/ship.py pack "$W/export" "$W/ship" --name "$name" || return 1
+                (   flock 9  # lanes ship one at a time: the count below stays true
+                    others=$(find "$OUT" -type f ! -name table3.txt ! -name "t3-$S.tgz" | wc -l)
+                    parts=$(find "$W/ship" -type f | wc -l)
+                    bytes=$(( $(du -sb "$OUT" | cut -f1) + $(du -sb "$W/ship" | cut -f1) + 8 * 1048576 ))  # +8 MiB: the tar
+                    if [ $((others + parts + 2)) -le 8 ] && [ "$bytes" -le $((64 * 1048576)) ]; then
+                        mv "$W/ship"/* "$OUT/" && touch "$W/SHIPPED" && echo "$row: model shipped ($parts parts)"
+                    else
+                        echo "$row: model not shipped in this call ($others files in OUT, $parts parts): the next call"
+                    fi ) 9> "$STAGE/.ship.lock"
+            }
             t3_row() {  # one row: train (resumable), detect; what comes back in $STAGE/t3-$S-$row/
                 local row=$1 W="$JAXGRASP_CACHE/runs/t3-$S-${EPOCHS:-paper}-$1" left
                 local cfg=${1%%+*}
@@ -126,7 +149,8 @@ for s in "${steps[@]}"; do
                 # finished: trained (DONE) and, with DETECT=1, its dump written (DUMPED) and scored (SCORED)
                 t3_finished() { [ -f "$W/DONE" ] && { [ "$det" != 1 ] || { [ -f "$W/DUMPED" ] \
                     && { [ "${SCORE:-1}" = 0 ] || [ -f "$W/SCORED" ]; }; }; }; }
-                if t3_finished; then echo "$row: done"; return 0; fi
+                t3_shipping() { [ -f "$W/DONE" ] && case " ${SHIP:-} " in *" $row "*) t3_ship "$row" "$W" & ;; esac; }
+                if t3_finished; then echo "$row: done"; t3_shipping; return 0; fi
                 if [ "$cfg" = msgeo ] || [ "$cfg" = msft ]; then
                     while [ ! -f "$MS/DONE" ] && [ $((end - SECONDS)) -ge 90 ]; do sleep 10; done
                     [ -f "$MS/DONE" ] || { echo "$row: ms not finished"; return 1; }
@@ -137,6 +161,7 @@ for s in "${steps[@]}"; do
                 [ -f "$W/DONE" ] || { timeout -k 20 "$left" python -m jaxgrasp.train \
                     --config "configs/msgeograsp.py:$cfg-gpu" --workdir "$W" "${T3_ARGS[@]}" && touch "$W/DONE"; }
                 cp "$W"/config.json "$W"/metrics.jsonl "$W"/eval.jsonl "$R/" 2>/dev/null
+                t3_shipping
                 if [ "$det" = 1 ] && [ -f "$W/DONE" ]; then
                     left=$((end - SECONDS))  # an incomplete dump resumes in the next call (--skip-existing)
                     # (timeout 0 would mean no limit: a spent budget skips the step)
@@ -157,7 +182,7 @@ for s in "${steps[@]}"; do
                 t3_finished  # else: out of time, resumes
             }
             t3_lane() { local row; for row in $1; do mkdir -p "$STAGE/t3-$S-$row"
-                t3_row "$row" >> "$STAGE/t3-$S-$row/log.txt" 2>&1 || break; done; }
+                t3_row "$row" >> "$STAGE/t3-$S-$row/log.txt" 2>&1 || break; done; wait; }  # wait: its ships
             mkdir -p "$STAGE"
             # never train on a set still being made (a `medium` step cut short by its LIMIT resumes first)
             complete "$JAXGRASP_CACHE/$S" \

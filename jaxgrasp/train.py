@@ -7,6 +7,8 @@ Usage::
     python -m jaxgrasp.train                      # configs/msgeograsp.py:msgeo-demo in workdir/train, ~10 min CPU
     JAX_COMPILATION_CACHE_DIR=C python -m jaxgrasp.train --compile-only --config ... [key=value ...]
         # the step compiled into the persistent cache C, no data needed (compile_step); the run then loads it
+    python -m jaxgrasp.train --workdir DIR --export MODEL_DIR [--step N]
+        # the model alone (config.json + model.npz, no optimizer state): detect / init_from read it
 
 What a run does (``train_and_evaluate(config, workdir)``):
 
@@ -105,7 +107,10 @@ __all__ = [
     "build_economicgrasp",
     "check_finite",
     "default_data_root",
+    "export_model",
     "main",
+    "init_from",
+    "load_model",
     "init_train_state",
     "make_optimizer",
     "make_train_step",
@@ -118,6 +123,7 @@ DEFAULT_CONFIG = str(REPO / "configs" / "msgeograsp.py") + ":msgeo-demo"
 """What ``python -m jaxgrasp.train`` runs without --config (about 10 minutes on a 2-core CPU)."""
 METRICS_NAME = "metrics.jsonl"
 CHECKPOINT_DIR = "checkpoints"
+MODEL_NAME = "model.npz"  # a model folder (export_model): config.json + this
 _RESUME_MAY_CHANGE = ("train.num_steps", "train.epochs", "train.init_from", "train.checkpoint_every",
                       "train.keep_checkpoints", "train.log_every", "train.progress", "train.tensorboard", "train.num_devices", "data.workers", "data.prefetch",
                       "eval.*", "detect.*")
@@ -659,11 +665,16 @@ def tensorboard_writer(logdir: pathlib.Path):
 def load_model(config: ml_collections.ConfigDict, workdir: str | os.PathLike, step: int | None = None
                ) -> tuple[nnx.Module, int]:
     """The model of ``config`` with the parameters of ``workdir``'s checkpoint ``step``
-    (None = the latest). Returns (model, step). Raises FileNotFoundError when the
-    workdir has no checkpoint (or not that step)."""
+    (None = the latest). Returns (model, step). ``workdir`` is a run folder (orbax
+    ``checkpoints/``) or, without one, a model folder ``export_model`` wrote
+    (``model.npz``, one step). Raises FileNotFoundError when the workdir has no
+    checkpoint (or not that step), ValueError for a model file that does not fit
+    ``config``'s model."""
     path = (pathlib.Path(workdir) / CHECKPOINT_DIR).resolve()
+    if not path.is_dir() and (pathlib.Path(workdir) / MODEL_NAME).is_file():
+        return _load_exported(config, pathlib.Path(workdir) / MODEL_NAME, step)
     if not path.is_dir():
-        raise FileNotFoundError(f"train: no checkpoints at {path}")
+        raise FileNotFoundError(f"train: no checkpoints at {path} (nor a {MODEL_NAME} of export_model)")
     manager = ocp.CheckpointManager(path, options=ocp.CheckpointManagerOptions(create=False))
     try:
         steps = sorted(manager.all_steps())
@@ -679,6 +690,106 @@ def load_model(config: ml_collections.ConfigDict, workdir: str | os.PathLike, st
         manager.close()
     model, _ = nnx.merge(graphdef, state)
     return model, int(step)
+
+
+_STEP_KEY = "__step__"  # model.npz: the checkpoint step it was exported from (int64 scalar)
+
+
+def _flat_model_state(model: nnx.Module) -> dict[str, np.ndarray]:
+    """The model's arrays (parameters, BatchNorm statistics; no RNG state) by path ``a/b/0/c``."""
+    pure = nnx.to_pure_dict(nnx.state(model, nnx.Not(nnx.RngState)))
+    flat = {}
+
+    def walk(d, prefix):
+        for k, v in d.items():
+            name = f"{prefix}{k}"
+            if isinstance(v, dict):
+                walk(v, name + "/")
+            else:
+                flat[name] = np.asarray(v)
+
+    walk(pure, "")
+    return flat
+
+
+def export_model(workdir: str | os.PathLike, out: str | os.PathLike, step: int | None = None,
+                 *, quiet: bool = True) -> pathlib.Path:
+    """Write run folder ``workdir``'s model at checkpoint ``step`` (None = the latest) as a model
+    folder ``out``: ``out/config.json`` (the run's) and ``out/model.npz``, every model array
+    (parameters and BatchNorm statistics, dtypes as trained; no optimizer or RNG state: about a
+    third of a checkpoint) under its path ``a/b/0/c``, plus ``__step__``. A model folder loads
+    wherever a run folder does for inference and initialisation: ``load_model``,
+    ``detect.Detector.from_workdir``, ``python -m jaxgrasp.detect --workdir out``,
+    ``train.init_from = out``. Both files are written under temporary names and renamed, so
+    an interrupted export leaves no partial model. Returns ``out/model.npz``."""
+    from jaxgrasp import detect as D
+
+    src, out = pathlib.Path(workdir), pathlib.Path(out)
+    cfg = D.load_config_json(src)
+    model, got = load_model(cfg, src, step)
+    flat = _flat_model_state(model)
+    if _STEP_KEY in flat:
+        raise ValueError(f"train.export_model: the model has an array named {_STEP_KEY!r}")
+    out.mkdir(parents=True, exist_ok=True)
+    tmp = out / (MODEL_NAME + ".partial")
+    with open(tmp, "wb") as f:
+        np.savez(f, **flat, **{_STEP_KEY: np.int64(got)})
+    cfg_tmp = out / "config.json.partial"
+    cfg_tmp.write_bytes((src / "config.json").read_bytes())
+    os.replace(cfg_tmp, out / "config.json")
+    os.replace(tmp, out / MODEL_NAME)
+    if not quiet:
+        n = sum(v.size for v in flat.values())
+        print(f"train: exported {src} step {got} -> {out / MODEL_NAME} ({len(flat)} arrays, {n:,} values, "
+              f"{(out / MODEL_NAME).stat().st_size / 2**20:.1f} MiB)", flush=True)
+    return out / MODEL_NAME
+
+
+def _load_exported(config: ml_collections.ConfigDict, path: pathlib.Path, step: int | None
+                   ) -> tuple[nnx.Module, int]:
+    """``load_model`` of a model folder: ``path`` = its model.npz, checked name by name against
+    ``config``'s model (every array present, no other, same shape and dtype)."""
+    import zipfile
+
+    model = build_model(config)
+    model.train()  # the mode a checkpoint's model comes back in (init_train_state)
+    flat = _flat_model_state(model)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            saved = {k: z[k] for k in z.files}
+    except (zipfile.BadZipFile, ValueError, OSError, EOFError) as e:
+        raise ValueError(f"train: {path} is not a readable model file ({type(e).__name__}: {e})") from e
+    if _STEP_KEY not in saved or np.shape(saved[_STEP_KEY]) != ():
+        raise ValueError(f"train: {path} has no {_STEP_KEY} scalar: not written by train.export_model")
+    got = int(saved.pop(_STEP_KEY))
+    if step is not None and int(step) != got:
+        raise FileNotFoundError(f"train: no checkpoint of step {step} in {path} (it holds step {got})")
+    missing = sorted(set(flat) - set(saved))
+    extra = sorted(set(saved) - set(flat))
+    wrong = sorted(k for k in set(flat) & set(saved)
+                   if saved[k].shape != flat[k].shape or saved[k].dtype != flat[k].dtype)
+    if missing or extra or wrong:
+        parts = [f"{len(missing)} missing (e.g. {missing[:3]})" if missing else "",
+                 f"{len(extra)} not in the model (e.g. {extra[:3]})" if extra else "",
+                 "; ".join(f"{k}: expected {flat[k].dtype}{list(flat[k].shape)}, got {saved[k].dtype}"
+                           f"{list(saved[k].shape)}" for k in wrong[:3])]
+        raise ValueError(f"train: {path} does not fit the config's model ({config.model.name}): "
+                         + "; ".join(p for p in parts if p))
+    state = nnx.state(model, nnx.Not(nnx.RngState))
+    pure = nnx.to_pure_dict(state)
+
+    def fill(d, prefix):
+        for k, v in d.items():
+            name = f"{prefix}{k}"
+            if isinstance(v, dict):
+                fill(v, name + "/")
+            else:
+                d[k] = jnp.asarray(saved[name])
+
+    fill(pure, "")
+    nnx.replace_by_pure_dict(state, pure)
+    nnx.update(model, state)
+    return model, got
 
 
 def init_from(graphdef: nnx.GraphDef, state: nnx.State, source: str | os.PathLike, *, quiet: bool = True
@@ -1173,8 +1284,28 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--frames", type=int, default=None,
                         help="with --compile-only and train.epochs > 0: the number of training frames (default: "
                              "counted in data.root, or predicted for the synthetic default)")
+    parser.add_argument("--export", metavar="DIR", default=None,
+                        help="write --workdir's model (latest checkpoint, or --step) to DIR as a model folder "
+                             "(config.json + model.npz: parameters and BatchNorm statistics, no optimizer state) "
+                             "and exit; jaxgrasp.detect --workdir DIR and train.init_from=DIR read it (export_model)")
+    parser.add_argument("--step", type=int, default=None, help="with --export: the checkpoint step")
     parser.add_argument("overrides", nargs="*", help="config overrides, key=value")
     args = parser.parse_args(argv)
+    if args.step is not None and args.export is None:
+        print("jaxgrasp.train: error: --step goes with --export (a run resumes from its latest checkpoint)",
+              file=sys.stderr)
+        return 2
+    if args.export is not None:
+        if args.compile_only or args.frames is not None or args.overrides:
+            print("jaxgrasp.train: error: --export takes --workdir and --step only (the run's own config is exported)",
+                  file=sys.stderr)
+            return 2
+        try:
+            export_model(args.workdir, args.export, args.step, quiet=False)
+        except (ValueError, FileNotFoundError) as e:
+            print(f"jaxgrasp.train: error: {e}", file=sys.stderr)
+            return 2
+        return 0
     if args.frames is not None and not args.compile_only:
         print("jaxgrasp.train: error: --frames goes with --compile-only (a run counts its frames)", file=sys.stderr)
         return 2

@@ -705,3 +705,80 @@ def test_evaluation_references_equal_the_baseline_cli(reference_run, root, tmp_p
     cfg.eval.references = ("nope",)
     with pytest.raises(ValueError, match="eval.references"):
         T._Evaluator(cfg, root, tmp_path / "x", quiet=True).references()
+
+
+def test_export_model_loads_like_the_run_folder(reference_run, root, tmp_path, capsys):
+    """``--export``: a model folder (config.json + model.npz, no optimizer state) holding exactly the
+    checkpoint's model arrays; detection from it equals detection from the run folder bit for bit,
+    ``init_from`` of it equals ``init_from`` of the run; a damaged or foreign model file is refused
+    with the array named."""
+    from flax import nnx
+
+    from jaxgrasp import detect as D
+    from jaxgrasp.data import graspnet as G
+
+    wd, out = reference_run, tmp_path / "model"
+    assert T.main(["--workdir", str(wd), "--export", str(out)]) == 0
+    assert "exported" in capsys.readouterr().out
+    assert sorted(p.name for p in out.iterdir()) == ["config.json", T.MODEL_NAME]
+    cfg = D.load_config_json(wd)
+    ref_model, step = T.load_model(cfg, wd)
+    ref = T._flat_model_state(ref_model)
+    with np.load(out / T.MODEL_NAME) as z:
+        saved = {k: z[k] for k in z.files}
+    assert int(saved.pop("__step__")) == step == NUM_STEPS
+    assert set(saved) == set(ref) and len(ref) > 10
+    for k in ref:
+        np.testing.assert_array_equal(saved[k], ref[k], err_msg=k)
+        assert saved[k].dtype == ref[k].dtype
+    # no optimizer state: the arrays are the model's parameters + batch statistics only
+    n_params = sum(np.size(x) for x in jax.tree.leaves(nnx.to_pure_dict(nnx.state(ref_model, nnx.Param))))
+    n_saved = sum(v.size for v in saved.values())
+    assert n_params <= n_saved < 1.01 * n_params
+
+    groot = G.GraspNetRoot(root)
+    frame = groot.load_frame(100, "realsense", 0)
+    (g_run,) = D.Detector.from_workdir(wd).detect_frames([frame])
+    det = D.Detector.from_workdir(out)
+    assert det.step == NUM_STEPS
+    (g_exp,) = det.detect_frames([frame])
+    np.testing.assert_array_equal(g_exp, g_run)
+
+    graphdef, state, _ = T.init_train_state(cfg)
+    a = jax.tree.leaves(T._saveable(T.init_from(graphdef, state, wd)))
+    b = jax.tree.leaves(T._saveable(T.init_from(graphdef, state, out)))
+    assert len(a) == len(b)
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(x, y)
+
+    # an earlier checkpoint exports its own step; a model folder holds one step
+    steps = sorted(int(p.name) for p in (wd / T.CHECKPOINT_DIR).iterdir() if p.name.isdigit())
+    early = tmp_path / "early"
+    assert T.main(["--workdir", str(wd), "--export", str(early), "--step", str(steps[0])]) == 0
+    assert T.load_model(cfg, early)[1] == steps[0] != NUM_STEPS
+    with pytest.raises(FileNotFoundError, match=f"holds step {NUM_STEPS}"):
+        T.load_model(cfg, out, step=steps[0])
+
+    # damaged and foreign files
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "config.json").write_bytes((out / "config.json").read_bytes())
+    (bad / T.MODEL_NAME).write_bytes((out / T.MODEL_NAME).read_bytes()[:1000])
+    with pytest.raises(ValueError, match="not a readable model file"):
+        T.load_model(cfg, bad)
+    name = sorted(ref)[0]
+    for change, msg in [(lambda d: d.pop(name), "1 missing"),
+                        (lambda d: d.__setitem__(name, np.zeros((3, 1), np.float32)), "expected"),
+                        (lambda d: d.__setitem__("x/y", np.zeros(2, np.float32)), "not in the model"),
+                        (lambda d: d.pop("__step__"), "no __step__")]:
+        d = dict(saved, __step__=np.int64(NUM_STEPS))
+        change(d)
+        np.savez(bad / T.MODEL_NAME, **d)
+        with pytest.raises(ValueError, match=msg):
+            T.load_model(cfg, bad)
+    assert T.main(["--workdir", str(tmp_path / "nothing"), "--export", str(tmp_path / "o")]) == 2
+    assert "no trained run" in capsys.readouterr().err
+    assert T.main(["--workdir", str(wd), "--step", "4"]) == 2
+    assert "--step goes with --export" in capsys.readouterr().err
+    assert T.main(["--workdir", str(wd), "--export", str(tmp_path / "o"), "train.num_steps=3"]) == 2
+    assert not (tmp_path / "o").exists()
