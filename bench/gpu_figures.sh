@@ -69,9 +69,15 @@ for s in "${steps[@]}"; do
                         --config "configs/msgeograsp.py:${row%%+*}-gpu" "${T3_ARGS[@]}" > "$OUT/prewarm-$row.txt" 2>&1
                     echo "prewarm $row: rc $?"; done ) & pw=$!
             fi
+            # SYNTH_ARGS: synth overrides, e.g. "scenes.test_seen=0 scenes.test_similar=0 scenes.test_novel=0":
+            # the training scenes alone (the same ones: a scene's objects, poses and views are seeded by its id;
+            # the test scenes' ~100 s saved where the rows are detected elsewhere, from SHIP's models); then
+            # FP_SCENES=0-99 fingerprints those (default: the test scenes, 100-189).
+            # shellcheck disable=SC2086
             timeout "${LIMIT:-560}" python -m jaxgrasp.synth --config "configs/synth.py:$S" \
-                --out "$JAXGRASP_CACHE/$S" --quiet \
-            && python bench/scene_fingerprint.py "$JAXGRASP_CACHE/$S" --out "$OUT/fingerprint-$S.json"
+                --out "$JAXGRASP_CACHE/$S" --quiet ${SYNTH_ARGS:-} \
+            && python bench/scene_fingerprint.py "$JAXGRASP_CACHE/$S" ${FP_SCENES:+--scenes $FP_SCENES} \
+                --out "$OUT/fingerprint-$S.json"
             rc=$?; [ -n "$pw" ] && wait "$pw"; (exit $rc) ;;
         econ)  # issue 8: EconomicGrasp on medium (resumes from its workdir; rerun until the AP table comes)
             W="$JAXGRASP_CACHE/runs/${ECON_RUN:-econ-gpu}"  # ECON_RUN: another run folder (an A/B beside it)

@@ -200,6 +200,19 @@ def test_plans_deterministic_and_in_the_real_numbering():
     assert len({p.object_ids for p in plans}) > 150  # scenes differ
 
 
+def test_training_scenes_do_not_depend_on_the_test_scenes():
+    """A set made without its test scenes (bench/gpu_figures.sh SYNTH_ARGS, where the rows are detected
+    elsewhere) plans the same training scenes: ids, objects and placement seeds are drawn per scene id."""
+    full = config_lib.load_config(f"{CONFIG}:medium_clean")
+    train_only = config_lib.apply_overrides(
+        config_lib.load_config(f"{CONFIG}:medium_clean"),
+        ["scenes.test_seen=0", "scenes.test_similar=0", "scenes.test_novel=0"])
+    a = [p for p in synth.plan_scenes(full) if p.split == "train"]
+    b = synth.plan_scenes(train_only)
+    assert len(a) == full.scenes.train == 100 and b == a
+    assert len({p.seed for p in b}) == 100
+
+
 def test_min_object_thickness_draws_only_thick_objects():
     """configs/synth.py:medium draws objects at least MIN_THICKNESS_MEDIUM thick: every planned object's
     smallest mesh extent (recomputed from the mesh's vertices) is at or above it, the other draws of the
