@@ -695,21 +695,19 @@ def load_model(config: ml_collections.ConfigDict, workdir: str | os.PathLike, st
 _STEP_KEY = "__step__"  # model.npz: the checkpoint step it was exported from (int64 scalar)
 
 
+def _leaf_slots(d: dict, prefix: str = "") -> Iterator[tuple[dict, Any, str]]:
+    """(parent dict, key, path ``a/b/0/c``) of every leaf of a nested pure dict, depth first."""
+    for k, v in d.items():
+        if isinstance(v, dict):
+            yield from _leaf_slots(v, f"{prefix}{k}/")
+        else:
+            yield d, k, f"{prefix}{k}"
+
+
 def _flat_model_state(model: nnx.Module) -> dict[str, np.ndarray]:
     """The model's arrays (parameters, BatchNorm statistics; no RNG state) by path ``a/b/0/c``."""
     pure = nnx.to_pure_dict(nnx.state(model, nnx.Not(nnx.RngState)))
-    flat = {}
-
-    def walk(d, prefix):
-        for k, v in d.items():
-            name = f"{prefix}{k}"
-            if isinstance(v, dict):
-                walk(v, name + "/")
-            else:
-                flat[name] = np.asarray(v)
-
-    walk(pure, "")
-    return flat
+    return {name: np.asarray(d[k]) for d, k, name in _leaf_slots(pure)}
 
 
 def export_model(workdir: str | os.PathLike, out: str | os.PathLike, step: int | None = None,
@@ -777,16 +775,8 @@ def _load_exported(config: ml_collections.ConfigDict, path: pathlib.Path, step: 
                          + "; ".join(p for p in parts if p))
     state = nnx.state(model, nnx.Not(nnx.RngState))
     pure = nnx.to_pure_dict(state)
-
-    def fill(d, prefix):
-        for k, v in d.items():
-            name = f"{prefix}{k}"
-            if isinstance(v, dict):
-                fill(v, name + "/")
-            else:
-                d[k] = jnp.asarray(saved[name])
-
-    fill(pure, "")
+    for d, k, name in list(_leaf_slots(pure)):
+        d[k] = jnp.asarray(saved[name])
     nnx.replace_by_pure_dict(state, pure)
     nnx.update(model, state)
     return model, got
