@@ -10,10 +10,10 @@ deflated, which takes it to ~55 MiB (plain deflate: ~60), then cut into parts of
     python bench/ship.py pack MODEL_DIR OUTDIR --name model-ms   # OUTDIR/model-ms.part0 ... .partN
     python bench/ship.py unpack OUTDIR/model-ms.part* --out MODEL_DIR2   # config.json + model.npz
 
-``unpack`` checks every part is there (the header names the count) and the arrays' SHA-256
+``unpack`` checks the parts hold all the data (the header gives its length) and the arrays' SHA-256
 against the packed one, and writes the same arrays (names, dtypes, shapes, bytes) into
 ``MODEL_DIR2/model.npz``. Stream: ``b"JGSHIP1\\n"``, 8-byte little-endian header length, JSON
-header (config text, per array name / dtype / shape, the data's SHA-256), then the deflated
+header (config text, per array name / dtype / shape, the arrays' SHA-256, the data's length), then the deflated
 regrouped bytes; part i is bytes [i * P, (i + 1) * P) of it.
 """
 
@@ -65,9 +65,10 @@ def pack(model_dir: str | pathlib.Path, out: str | pathlib.Path, name: str, part
             arrays.append({"name": k, "dtype": a.dtype.str, "shape": list(a.shape)})
             chunks.append(z.compress(_regroup(a)))
     chunks.append(z.flush())
+    data = b"".join(chunks)
     header = json.dumps({"config": (model_dir / "config.json").read_text(), "arrays": arrays,
-                         "sha256": sha.hexdigest()}).encode()
-    stream = MAGIC + len(header).to_bytes(8, "little") + header + b"".join(chunks)
+                         "sha256": sha.hexdigest(), "data_bytes": len(data)}).encode()
+    stream = MAGIC + len(header).to_bytes(8, "little") + header + data
     size = int(part_mib * 2**20)
     if size < 1:
         raise ValueError(f"ship: --part-mib must be > 0, got {part_mib}")
@@ -101,8 +102,12 @@ def unpack(parts: list[str | pathlib.Path], out: str | pathlib.Path) -> pathlib.
         header = json.loads(stream[len(MAGIC) + 8:len(MAGIC) + 8 + hlen])
     except ValueError as e:
         raise ValueError(f"ship: the header of {by_index[0]} is damaged ({e})") from e
+    data = stream[len(MAGIC) + 8 + hlen:]
+    if len(data) != header.get("data_bytes"):
+        raise ValueError(f"ship: {len(by_index)} parts hold {len(data)} bytes of data, the header says "
+                         f"{header.get('data_bytes')}: a part is missing at the end, or cut short")
     try:
-        raw = zlib.decompress(stream[len(MAGIC) + 8 + hlen:])
+        raw = zlib.decompress(data)
     except zlib.error as e:
         raise ValueError(f"ship: the data of {len(by_index)} parts does not inflate ({e}): a part is missing at the "
                          "end or damaged") from e

@@ -71,7 +71,7 @@ def test_missing_damaged_and_bad_input(model_dir, tmp_path, capsys):
     parts = S.pack(d, tmp_path / "out", "m", part_mib=0.05)
     with pytest.raises(ValueError, match="without gaps"):
         S.unpack([parts[0], parts[2]], tmp_path / "x")
-    with pytest.raises(ValueError, match="does not inflate"):
+    with pytest.raises(ValueError, match="a part is missing at the end"):
         S.unpack(parts[:-1], tmp_path / "x")  # the last part missing
     junk = tmp_path / "junk.part0"
     junk.write_bytes(parts[1].read_bytes())  # a middle part where the first belongs
