@@ -751,7 +751,10 @@ def _load_exported(config: ml_collections.ConfigDict, path: pathlib.Path, step: 
 
     model = build_model(config)
     model.train()  # the mode a checkpoint's model comes back in (init_train_state)
-    flat = _flat_model_state(model)
+    state = nnx.state(model, nnx.Not(nnx.RngState))
+    pure = nnx.to_pure_dict(state)
+    slots = list(_leaf_slots(pure))
+    flat = {name: np.asarray(d[k]) for d, k, name in slots}
     try:
         with np.load(path, allow_pickle=False) as z:
             saved = {k: z[k] for k in z.files}
@@ -773,9 +776,7 @@ def _load_exported(config: ml_collections.ConfigDict, path: pathlib.Path, step: 
                            f"{list(saved[k].shape)}" for k in wrong[:3])]
         raise ValueError(f"train: {path} does not fit the config's model ({config.model.name}): "
                          + "; ".join(p for p in parts if p))
-    state = nnx.state(model, nnx.Not(nnx.RngState))
-    pure = nnx.to_pure_dict(state)
-    for d, k, name in list(_leaf_slots(pure)):
+    for d, k, name in slots:
         d[k] = jnp.asarray(saved[name])
     nnx.replace_by_pure_dict(state, pure)
     nnx.update(model, state)
@@ -785,7 +786,8 @@ def _load_exported(config: ml_collections.ConfigDict, path: pathlib.Path, step: 
 def init_from(graphdef: nnx.GraphDef, state: nnx.State, source: str | os.PathLike, *, quiet: bool = True
               ) -> nnx.State:
     """Fresh (model, optimizer) ``state`` with the model's parameters and BatchNorm statistics
-    replaced by those of run folder ``source`` (its config.json + latest checkpoint) wherever
+    replaced by those of ``source`` (a run folder's config.json + latest checkpoint, or a model
+    folder of ``export_model``) wherever
     the names and shapes match (e.g. a stage-1 MS model under the MS+Geo model: everything
     but the Geo projection). The optimizer state stays fresh. Raises ValueError when nothing
     matches, FileNotFoundError for a folder without a run."""
@@ -794,25 +796,18 @@ def init_from(graphdef: nnx.GraphDef, state: nnx.State, source: str | os.PathLik
     src_cfg = D.load_config_json(source)
     src_model, src_step = load_model(src_cfg, source)
     model, opt = nnx.merge(graphdef, state)
-    src = nnx.to_pure_dict(nnx.state(src_model, nnx.Not(nnx.RngState)))
+    src = _flat_model_state(src_model)
     dst_state = nnx.state(model, nnx.Not(nnx.RngState))
     dst = nnx.to_pure_dict(dst_state)
     counts = {"copied": 0, "new": 0, "shape": 0}
-
-    def merge(d, s_):
-        for k, v in d.items():
-            if isinstance(v, dict):
-                merge(v, s_.get(k, {}) if isinstance(s_, dict) else {})
-            elif isinstance(s_, dict) and k in s_ and not isinstance(s_[k], dict):
-                if np.shape(s_[k]) == np.shape(v):
-                    d[k] = jnp.asarray(s_[k], jnp.asarray(v).dtype)
-                    counts["copied"] += 1
-                else:
-                    counts["shape"] += 1
-            else:
-                counts["new"] += 1
-
-    merge(dst, src)
+    for d, k, name in list(_leaf_slots(dst)):
+        if name not in src:
+            counts["new"] += 1
+        elif np.shape(src[name]) == np.shape(d[k]):
+            d[k] = jnp.asarray(src[name], jnp.asarray(d[k]).dtype)
+            counts["copied"] += 1
+        else:
+            counts["shape"] += 1
     if counts["copied"] == 0:
         raise ValueError(f"train.init_from {source}: no parameter of that run matches this model's names and shapes")
     nnx.replace_by_pure_dict(dst_state, dst)
